@@ -1,0 +1,792 @@
+"""Invasion of air (P2/P3): the flip rule, a jitted event step, and the Python-level driver.
+
+One call of the jitted step advances a lane to its next event:
+
+1. while no interface cell is unstable: raise ``p`` by one grid step ``dp`` and relax (P1);
+   the warm start is the old state scaled by ``(p_new/p_old)^(1/nu)``, which is the exact
+   relaxed state of the homogeneous energy at fixed phi, so these relaxations are short;
+2. flip the most unstable interface cell (largest ``|s_m|``, eq. wet/dry rule:elastic) and
+   relax again.
+
+A wet interface cell is a wet cell sharing an edge with a dry cell or with the top surface; a
+dry interface cell is a dry cell sharing an edge with a wet cell. A wet one is unstable for
+``s_m >= 0``, a dry one for ``s_m < 0``. Pressures live on the grid ``p_n = n dp``.
+
+The step is a pure function of an immutable :class:`InvasionState`; ``phi`` is a float mask so
+nothing retraces as cells flip. :func:`simulate_batch` vmaps the same step over lanes, which run
+in lockstep; each lane stops on its own condition and then idles.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import sys
+import warnings
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from . import analytic
+from ._checks import check_positive, check_range, is_concrete, require_x64
+from .disorder import check_gamma
+from .energy import free_to_full, full_to_free, margins
+from .lattice import TriangularLattice
+from .observables import Observables, observables
+from .params import Params
+from .relax import DEFAULT_GTOL, check_solver_options, relax_free
+
+__all__ = [
+    "InvasionState",
+    "StepRecord",
+    "Events",
+    "Snapshot",
+    "SimulationResult",
+    "NonConvergenceError",
+    "STOP_REASONS",
+    "interface_masks",
+    "most_unstable",
+    "initial_state",
+    "advance",
+    "simulate",
+    "simulate_batch",
+]
+
+STOP_REASONS = (
+    "running",
+    "stop_depth",
+    "stop_dry_fraction",
+    "p_max",
+    "max_events",
+    "all_dry",
+    "nonfinite",
+    "nonconverged",
+)
+_R = {name: k for k, name in enumerate(STOP_REASONS)}
+DEFAULT_P_MAX_DGAMMAS = 20.0
+
+
+class NonConvergenceError(RuntimeError):
+    """A relaxation did not reach ``gtol`` and the run was told to raise."""
+
+
+class InvasionState(NamedTuple):
+    """State of one lane between events (immutable pytree).
+
+    u: ``(N, 2)`` relaxed displacements; phi: ``(M,)`` float 0/1; p_index: int, ``p = p_index dp``;
+    n_events: flips so far; done: the lane has stopped; reason: index into :data:`STOP_REASONS`.
+    """
+
+    u: jax.Array
+    phi: jax.Array
+    p_index: jax.Array
+    n_events: jax.Array
+    done: jax.Array
+    reason: jax.Array
+
+
+class StepRecord(NamedTuple):
+    """What one call of :func:`advance` did (scalars per lane)."""
+
+    flipped: jax.Array
+    p_index: jax.Array
+    p: jax.Array
+    cell: jax.Array
+    dry: jax.Array
+    margin: jax.Array
+    iterations: jax.Array
+    grad_evals: jax.Array
+    grad_norm: jax.Array
+    converged: jax.Array
+    p_steps: jax.Array
+    p_step_grad_evals: jax.Array
+    p_steps_converged: jax.Array
+    dry_fraction: jax.Array
+    X_max: jax.Array
+    X_0: jax.Array
+    X_1: jax.Array
+    finite: jax.Array
+    done: jax.Array
+    reason: jax.Array
+
+
+class _Stops(NamedTuple):
+    stop_depth: jax.Array
+    stop_dry_fraction: jax.Array
+    p_max_index: jax.Array
+    max_events: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class _Config:
+    solver: str
+    gtol: float
+    maxiter: int | None
+
+
+def interface_masks(lattice: TriangularLattice, phi):
+    """``(wet_interface, dry_interface)``, each ``(M,)`` bool.
+
+    Wet interface: wet and sharing an edge with a dry cell or with the top surface.
+    Dry interface: dry and sharing an edge with a wet cell. Bottom edges have no neighbour
+    (the bottom reflects phi).
+    """
+    nbr = jnp.asarray(lattice.neighbors)
+    has = jnp.asarray(lattice.neighbor_mask)
+    dry = phi > 0.5
+    nbr_dry = jnp.any(has & dry[jnp.maximum(nbr, 0)], axis=1)
+    nbr_wet = jnp.any(has & ~dry[jnp.maximum(nbr, 0)], axis=1)
+    wet_if = ~dry & (jnp.asarray(lattice.top_cells) | nbr_dry)
+    dry_if = dry & nbr_wet
+    return wet_if, dry_if
+
+
+def most_unstable(lattice: TriangularLattice, u, phi, p, gamma):
+    """The flip candidate: ``(any_unstable, cell, margin)``.
+
+    Among unstable interface cells, the one with the largest ``|s_m|`` (lowest index on ties).
+    """
+    s = margins(lattice, u, p, gamma)
+    wet_if, dry_if = interface_masks(lattice, phi)
+    unstable = (wet_if & (s >= 0)) | (dry_if & (s < 0))
+    score = jnp.where(unstable, jnp.abs(s), -1.0)
+    m = jnp.argmax(score)
+    return score[m] >= 0, m, s[m]
+
+
+def _relax_u(lattice, cfg, u, phi, p, params):
+    x, info = relax_free(
+        lattice, full_to_free(lattice, u), phi, p, params, cfg.solver, cfg.gtol, cfg.maxiter
+    )
+    return free_to_full(lattice, x), info
+
+
+def advance(lattice, cfg: _Config, state: InvasionState, gamma, params: Params, stops: _Stops):
+    """Advance one lane to its next flip (pure; see the module docstring).
+
+    Returns ``(new_state, StepRecord)``. A lane that is already done is returned unchanged.
+    """
+    dp = params.dp
+    active = ~state.done
+
+    def p_of(k):
+        return k.astype(jnp.float64) * dp
+
+    any0, _, _ = most_unstable(lattice, state.u, state.phi, p_of(state.p_index), gamma)
+    has_wet = jnp.any(state.phi < 0.5)
+
+    # (P2) raise p until some interface cell is unstable.
+    def cond(c):
+        u, k, any_u, n, nge, conv, finite = c
+        return active & has_wet & ~any_u & finite & (k < stops.p_max_index)
+
+    def body(c):
+        u, k, any_u, n, nge, conv, finite = c
+        k_new = k + 1
+        p_old, p_new = p_of(k), p_of(k_new)
+        scale = jnp.where(
+            p_old > 0, (p_new / jnp.where(p_old > 0, p_old, 1.0)) ** (1 / params.nu), 1.0
+        )
+        u, info = _relax_u(lattice, cfg, u * scale, state.phi, p_new, params)
+        any_u, _, _ = most_unstable(lattice, u, state.phi, p_new, gamma)
+        finite = jnp.all(jnp.isfinite(u))
+        return (u, k_new, any_u, n + 1, nge + info.grad_evals, conv & info.converged, finite)
+
+    c0 = (
+        state.u,
+        state.p_index,
+        any0,
+        jnp.array(0),
+        jnp.array(0),
+        jnp.array(True),
+        jnp.array(True),
+    )
+    u, k, any_u, n_ps, nge_ps, conv_ps, finite = lax.while_loop(cond, body, c0)
+    p = p_of(k)
+
+    # (P3) flip the most unstable cell and relax.
+    _, cell, margin = most_unstable(lattice, u, state.phi, p, gamma)
+    flip = active & any_u & finite
+    new_val = 1.0 - state.phi[cell]
+    phi = jnp.where(flip, state.phi.at[cell].set(new_val), state.phi)
+
+    def do_relax(u):
+        return _relax_u(lattice, cfg, u, phi, p, params)
+
+    def no_relax(u):
+        z = jnp.array(0)
+        return u, type(_relax_u(lattice, cfg, u, phi, p, params)[1])(
+            z, z, jnp.zeros((), jnp.float64), jnp.array(True)
+        )
+
+    u_new, info = lax.cond(flip, do_relax, no_relax, u)
+    finite = finite & jnp.all(jnp.isfinite(u_new))
+    n_events = state.n_events + flip.astype(state.n_events.dtype)
+    obs: Observables = observables(lattice, phi)
+
+    reason = jnp.array(_R["running"])
+    reason = jnp.where(active & has_wet & ~any_u & (k >= stops.p_max_index), _R["p_max"], reason)
+    reason = jnp.where(flip & (n_events >= stops.max_events), _R["max_events"], reason)
+    reason = jnp.where(
+        flip & (obs.dry_fraction >= stops.stop_dry_fraction), _R["stop_dry_fraction"], reason
+    )
+    reason = jnp.where(flip & (obs.X_max >= stops.stop_depth), _R["stop_depth"], reason)
+    reason = jnp.where(active & ~jnp.any(phi < 0.5), _R["all_dry"], reason)
+    reason = jnp.where(active & ~finite, _R["nonfinite"], reason)
+    reason = jnp.where(active, reason, state.reason)
+    done = state.done | (reason != _R["running"])
+
+    new_state = InvasionState(
+        u=jnp.where(active, u_new, state.u),
+        phi=phi,
+        p_index=jnp.where(active, k, state.p_index),
+        n_events=n_events,
+        done=done,
+        reason=reason,
+    )
+    record = StepRecord(
+        flipped=flip,
+        p_index=k,
+        p=p,
+        cell=cell,
+        dry=new_val.astype(jnp.int8),
+        margin=margin,
+        iterations=info.iterations,
+        grad_evals=info.grad_evals,
+        grad_norm=info.grad_norm,
+        converged=info.converged,
+        p_steps=n_ps,
+        p_step_grad_evals=nge_ps,
+        p_steps_converged=conv_ps,
+        dry_fraction=obs.dry_fraction,
+        X_max=obs.X_max,
+        X_0=obs.X_0,
+        X_1=obs.X_1,
+        finite=finite,
+        done=done,
+        reason=reason,
+    )
+    return new_state, record
+
+
+@functools.cache
+def _compiled_advance(lattice, cfg, batched):
+    f = functools.partial(advance, lattice, cfg)
+    if batched:
+        f = jax.vmap(f, in_axes=(0, 0, None, None))
+    return jax.jit(f)
+
+
+@functools.cache
+def _compiled_relax(lattice, cfg, batched):
+    def f(u, phi, p, params):
+        return _relax_u(lattice, cfg, u, phi, p, params)
+
+    if batched:
+        f = jax.vmap(f, in_axes=(0, 0, None, None))
+    return jax.jit(f)
+
+
+def initial_state(lattice, gamma, params, p_index, *, start="onset"):
+    """The all-wet state at grid index ``p_index``: the uniaxial state of eq. (Ua)
+    (``start="onset"``) or the undeformed lattice (``start="zero"``)."""
+    p = p_index * params.dp
+    if start == "onset":
+        u = analytic.uniaxial_displacement(lattice, p, params.K, params.G, params.nu)
+    else:
+        u = jnp.zeros((lattice.num_vertices, 2))
+    return InvasionState(
+        u=u,
+        phi=jnp.zeros(lattice.num_cells),
+        p_index=jnp.asarray(p_index, dtype=jnp.int64),
+        n_events=jnp.array(0, dtype=jnp.int64),
+        done=jnp.array(False),
+        reason=jnp.array(_R["running"]),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Results
+# --------------------------------------------------------------------------------------------
+
+
+class Events(NamedTuple):
+    """Every flip of a run, as NumPy arrays of length ``n_events``.
+
+    p: pressure of the flip; p_index: its grid index; cell: flipped cell; dry: new state (1 dry,
+    0 wet); margin: ``s_m`` before the flip; iterations, grad_evals, grad_norm, converged: the
+    relaxation after the flip; p_steps, p_step_grad_evals, p_steps_converged: the pressure steps
+    (and their relaxations) that preceded the flip.
+    """
+
+    p: np.ndarray
+    p_index: np.ndarray
+    cell: np.ndarray
+    dry: np.ndarray
+    margin: np.ndarray
+    iterations: np.ndarray
+    grad_evals: np.ndarray
+    grad_norm: np.ndarray
+    converged: np.ndarray
+    p_steps: np.ndarray
+    p_step_grad_evals: np.ndarray
+    p_steps_converged: np.ndarray
+
+
+class Snapshot(NamedTuple):
+    """The state after ``event`` flips: u ``(N, 2)``, phi ``(M,)``, p."""
+
+    event: int
+    p: float
+    p_index: int
+    u: np.ndarray
+    phi: np.ndarray
+
+
+@dataclasses.dataclass
+class SimulationResult:
+    """Outcome of :func:`simulate` (one lane).
+
+    events: :class:`Events`; observables: :class:`~jaxcrack.observables.Observables` of arrays,
+    one entry per event (after the flip); phi, u, p, p_index: final state; stop_reason: one of
+    :data:`STOP_REASONS`; snapshots: list of :class:`Snapshot`; onset_index: grid index the run
+    started from.
+    """
+
+    lattice: TriangularLattice
+    params: Params
+    gamma: np.ndarray
+    events: Events
+    observables: Observables
+    phi: np.ndarray
+    u: np.ndarray
+    p: float
+    p_index: int
+    stop_reason: str
+    snapshots: list
+    onset_index: int
+    solver: str
+    gtol: float
+    versions: dict
+
+    @property
+    def n_events(self) -> int:
+        return int(self.events.cell.shape[0])
+
+    @property
+    def all_converged(self) -> bool:
+        return bool(np.all(self.events.converged) and np.all(self.events.p_steps_converged))
+
+
+def _versions():
+    import jaxlib
+
+    from . import __version__
+
+    return {
+        "jaxcrack": __version__,
+        "jax": jax.__version__,
+        "jaxlib": jaxlib.__version__,
+        "numpy": np.__version__,
+        "x64": bool(jax.config.read("jax_enable_x64")),
+        "backend": jax.default_backend(),
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Driver
+# --------------------------------------------------------------------------------------------
+
+
+def _validate_run(
+    lattice,
+    params,
+    stop_depth,
+    stop_dry_fraction,
+    max_events,
+    p_max,
+    snapshot_every,
+    on_nonconvergence,
+    start,
+):
+    if not isinstance(lattice, TriangularLattice):
+        raise ValueError(f"lattice must be a TriangularLattice, got {type(lattice).__name__}")
+    if not isinstance(params, Params):
+        raise ValueError(f"params must be a jaxcrack.Params, got {type(params).__name__}")
+    if not is_concrete(params):
+        raise ValueError("simulate needs concrete Params (K, G, dgamma, dp not traced)")
+    for name in ("K", "G", "dgamma", "dp"):
+        if np.ndim(getattr(params, name)) != 0:
+            raise ValueError(
+                f"params.{name} must be a scalar for simulate, got shape "
+                f"{np.shape(getattr(params, name))}"
+            )
+    if stop_depth is not None:
+        check_range("stop_depth", stop_depth, 0.0, 1.0, closed=(False, True))
+    if stop_dry_fraction is not None:
+        check_range("stop_dry_fraction", stop_dry_fraction, 0.0, 1.0, closed=(False, True))
+    if max_events is not None and (
+        isinstance(max_events, bool)
+        or not isinstance(max_events, (int, np.integer))
+        or max_events < 1
+    ):
+        raise ValueError(f"max_events must be an integer >= 1, got {max_events!r}")
+    if p_max is not None:
+        check_positive("p_max", p_max)
+    if snapshot_every is not None and (
+        isinstance(snapshot_every, bool)
+        or not isinstance(snapshot_every, (int, np.integer))
+        or snapshot_every < 1
+    ):
+        raise ValueError(f"snapshot_every must be an integer >= 1, got {snapshot_every!r}")
+    if on_nonconvergence not in ("warn", "raise", "stop"):
+        raise ValueError(
+            f"on_nonconvergence must be 'warn', 'raise' or 'stop', got {on_nonconvergence!r}"
+        )
+    if start not in ("onset", "zero"):
+        raise ValueError(f"start must be 'onset' or 'zero', got {start!r}")
+
+
+def _start_index(lattice, gamma_b, params, start):
+    """Grid index to start from, shared by all lanes (the earliest lane's onset minus one)."""
+    K, G, nu, dp = (float(params.K), float(params.G), params.nu, float(params.dp))
+    gmin = float(np.min(gamma_b[:, lattice.top_cells]))
+    gmin_all = np.min(gamma_b[:, lattice.top_cells], axis=1)
+    drive = float(analytic.max_invasion_drive(K, G, nu))
+    if np.any(drive < gmin_all):
+        raise ValueError(
+            f"K + G = {K + G:g} is below the hardness condition for air invasion "
+            f"(eq. hardness condition): p (1 + U_a(p)) never exceeds {drive:.6g} < min surface "
+            f"gamma {float(np.max(gmin_all)):.6g}, so air never invades. Need K + G >= about "
+            f"{float(analytic.hardness_threshold(float(params.dgamma), nu)):.6g}."
+        )
+    if start == "zero":
+        return 0
+    n0 = analytic._np_onset_index(K, G, dp, gmin, nu)
+    return max(n0 - 1, 0)
+
+
+def _run(
+    lattice,
+    gamma_b,
+    params,
+    *,
+    batched,
+    stop_depth,
+    stop_dry_fraction,
+    max_events,
+    p_max,
+    solver,
+    gtol,
+    maxiter,
+    snapshot_every,
+    on_nonconvergence,
+    progress,
+    start,
+):
+    require_x64()
+    _validate_run(
+        lattice,
+        params,
+        stop_depth,
+        stop_dry_fraction,
+        max_events,
+        p_max,
+        snapshot_every,
+        on_nonconvergence,
+        start,
+    )
+    check_solver_options(solver, gtol, maxiter)
+    cfg = _Config(solver, float(gtol), maxiter)
+    B = gamma_b.shape[0]
+    n_start = _start_index(lattice, gamma_b, params, start)
+    dp = float(params.dp)
+    if p_max is None:
+        p_onset = float(
+            analytic.onset_pressure(
+                float(params.K),
+                float(params.G),
+                nu=params.nu,
+                gamma_min=float(np.min(gamma_b[:, lattice.top_cells])),
+            )
+        )
+        p_max = p_onset + DEFAULT_P_MAX_DGAMMAS * float(params.dgamma)
+    p_max_index = int(np.floor(p_max / dp + 1e-9))
+    if p_max_index < n_start:
+        raise ValueError(
+            f"p_max = {p_max:g} lies below the onset of invasion "
+            f"(p = {n_start * dp:g}); nothing would happen"
+        )
+    stops = _Stops(
+        stop_depth=jnp.asarray(np.inf if stop_depth is None else float(stop_depth)),
+        stop_dry_fraction=jnp.asarray(
+            np.inf if stop_dry_fraction is None else float(stop_dry_fraction)
+        ),
+        p_max_index=jnp.asarray(p_max_index, dtype=jnp.int64),
+        max_events=jnp.asarray(
+            np.iinfo(np.int64).max if max_events is None else int(max_events), dtype=jnp.int64
+        ),
+    )
+    gamma_j = jnp.asarray(gamma_b)
+    states = [initial_state(lattice, gamma_j[b], params, n_start, start=start) for b in range(B)]
+    state = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
+    # Polish the analytic start (it is exact when b |U_a| > 1, else this does the work).
+    relax_fn = _compiled_relax(lattice, cfg, True)
+    u0, _ = relax_fn(state.u, state.phi, n_start * dp, params)
+    state = state._replace(u=u0)
+    if not batched:
+        state = jax.tree_util.tree_map(lambda x: x[0], state)
+        gamma_in = gamma_j[0]
+    else:
+        gamma_in = gamma_j
+    step = _compiled_advance(lattice, cfg, batched)
+
+    records = [[] for _ in range(B)]
+    snaps = [[] for _ in range(B)]
+    stop_override = [None] * B
+    show = sys.stderr.isatty() if progress is None else bool(progress)
+    bar = None
+    if show:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=max_events, unit="event", desc="jaxcrack", dynamic_ncols=True)
+    try:
+        while True:
+            state, rec = step(state, gamma_in, params, stops)
+            rec = jax.device_get(rec)
+            if not batched:
+                rec = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], rec)
+            for b in range(B):
+                if stop_override[b] is not None:
+                    continue
+                r = jax.tree_util.tree_map(lambda x, b=b: x[b], rec)
+                if not r.finite:
+                    k = len(records[b])
+                    raise FloatingPointError(
+                        f"lane {b}: non-finite displacements in the relaxation at event {k} "
+                        f"(p = {float(r.p):.9g}, cell {int(r.cell)}); the run is stopped"
+                    )
+                if r.flipped:
+                    records[b].append(r)
+                    k = len(records[b])
+                    if not (r.converged and r.p_steps_converged):
+                        msg = (
+                            f"lane {b}: relaxation did not converge at event {k - 1} "
+                            f"(p = {float(r.p):.9g}, cell {int(r.cell)}, max|grad| = "
+                            f"{float(r.grad_norm):.3g} > gtol = {gtol:g})"
+                        )
+                        if on_nonconvergence == "raise":
+                            raise NonConvergenceError(msg)
+                        warnings.warn(msg, RuntimeWarning, stacklevel=3)
+                        if on_nonconvergence == "stop":
+                            stop_override[b] = "nonconverged"
+                    if snapshot_every is not None and k % snapshot_every == 0:
+                        snaps[b].append(_snapshot(state, b, batched, k, dp))
+            if bar is not None:
+                r0 = jax.tree_util.tree_map(lambda x: x[0], rec)
+                bar.update(int(np.sum(rec.flipped[:1])))
+                bar.set_postfix(
+                    p=f"{float(r0.p):.6f}",
+                    dp=f"{(float(r0.p) - 1) / float(params.dgamma):.3f}",
+                    dry=f"{float(r0.dry_fraction):.4f}",
+                    Xmax=f"{float(r0.X_max):.3f}",
+                    it=int(r0.iterations),
+                    refresh=False,
+                )
+            done = np.atleast_1d(np.asarray(rec.done))
+            if all(bool(done[b]) or stop_override[b] is not None for b in range(B)):
+                break
+            if stop_override[0] is not None and not batched:
+                break
+    finally:
+        if bar is not None:
+            bar.close()
+
+    state = jax.device_get(state)
+    results = []
+    for b in range(B):
+        st = jax.tree_util.tree_map(
+            lambda x, b=b: np.asarray(x)[b] if batched else np.asarray(x), state
+        )
+        reason = stop_override[b] or STOP_REASONS[int(st.reason)]
+        evs = records[b]
+        final_snap = Snapshot(
+            len(evs), float(st.p_index) * dp, int(st.p_index), np.asarray(st.u), np.asarray(st.phi)
+        )
+        if not snaps[b] or snaps[b][-1].event != final_snap.event:
+            snaps[b].append(final_snap)
+        results.append(
+            _make_result(lattice, params, gamma_b[b], evs, st, reason, snaps[b], n_start, cfg, dp)
+        )
+    return results
+
+
+def _snapshot(state, b, batched, k, dp):
+    st = jax.device_get(state)
+    pick = (lambda x: np.asarray(x)[b]) if batched else np.asarray
+    return Snapshot(
+        k, float(pick(st.p_index)) * dp, int(pick(st.p_index)), pick(st.u), pick(st.phi)
+    )
+
+
+def _make_result(lattice, params, gamma, evs, st, reason, snaps, n_start, cfg, dp):
+    def col(name, dtype):
+        return np.asarray([getattr(r, name) for r in evs], dtype=dtype)
+
+    events = Events(
+        p=col("p_index", np.int64) * dp,
+        p_index=col("p_index", np.int64),
+        cell=col("cell", np.int64),
+        dry=col("dry", np.int8),
+        margin=col("margin", np.float64),
+        iterations=col("iterations", np.int64),
+        grad_evals=col("grad_evals", np.int64),
+        grad_norm=col("grad_norm", np.float64),
+        converged=col("converged", bool),
+        p_steps=col("p_steps", np.int64),
+        p_step_grad_evals=col("p_step_grad_evals", np.int64),
+        p_steps_converged=col("p_steps_converged", bool),
+    )
+    obs = Observables(
+        dry_fraction=col("dry_fraction", np.float64),
+        X_max=col("X_max", np.float64),
+        X_0=col("X_0", np.float64),
+        X_1=col("X_1", np.float64),
+    )
+    return SimulationResult(
+        lattice=lattice,
+        params=params,
+        gamma=np.asarray(gamma),
+        events=events,
+        observables=obs,
+        phi=np.asarray(st.phi),
+        u=np.asarray(st.u),
+        p=float(st.p_index) * dp,
+        p_index=int(st.p_index),
+        stop_reason=reason,
+        snapshots=snaps,
+        onset_index=n_start,
+        solver=cfg.solver,
+        gtol=cfg.gtol,
+        versions=_versions(),
+    )
+
+
+_DOC_ARGS = """
+    Args:
+      lattice: :class:`TriangularLattice`.
+      gamma: drying resistances, see :func:`~jaxcrack.random_gamma`.
+      params: concrete :class:`Params`.
+      stop_depth: stop once ``X_max >= stop_depth`` (a fraction of H in ``(0, 1]``).
+      stop_dry_fraction: stop once the dry fraction reaches this value.
+      max_events: stop after this many flips.
+      p_max: stop when p would exceed it. Default ``p_onset + 20 dgamma``, past which even a
+        rigid lattice has dried every reachable cell.
+      solver, gtol, maxiter: relaxation options, see :func:`~jaxcrack.relax`.
+      snapshot_every: keep ``(u, phi, p)`` every this many events (the final state is always
+        kept).
+      on_nonconvergence: ``"warn"`` (default; recorded on the event and warned), ``"raise"``
+        (:class:`NonConvergenceError`) or ``"stop"`` (end the run, stop_reason
+        ``"nonconverged"``).
+      progress: show a tqdm bar (default: when stderr is a terminal).
+      start: ``"onset"`` (default) starts one grid step below the analytic onset of
+        eq. (air invasion condition) from the exact uniaxial state; ``"zero"`` steps from
+        ``p = 0``. Both give the same run.
+"""
+
+
+def simulate(
+    lattice,
+    gamma,
+    params,
+    *,
+    stop_depth=None,
+    stop_dry_fraction=None,
+    max_events=None,
+    p_max=None,
+    solver="auto",
+    gtol=DEFAULT_GTOL,
+    maxiter=None,
+    snapshot_every=None,
+    on_nonconvergence="warn",
+    progress=None,
+    start="onset",
+):
+    """Run the drying invasion on one lattice until a stop condition holds.
+
+    Returns a :class:`SimulationResult`.
+    """
+    require_x64()
+    g = check_gamma(gamma, lattice) if isinstance(lattice, TriangularLattice) else gamma
+    return _run(
+        lattice,
+        np.asarray(g)[None],
+        params,
+        batched=False,
+        stop_depth=stop_depth,
+        stop_dry_fraction=stop_dry_fraction,
+        max_events=max_events,
+        p_max=p_max,
+        solver=solver,
+        gtol=gtol,
+        maxiter=maxiter,
+        snapshot_every=snapshot_every,
+        on_nonconvergence=on_nonconvergence,
+        progress=progress,
+        start=start,
+    )[0]
+
+
+def simulate_batch(
+    lattice,
+    gammas,
+    params,
+    *,
+    stop_depth=None,
+    stop_dry_fraction=None,
+    max_events=None,
+    p_max=None,
+    solver="auto",
+    gtol=DEFAULT_GTOL,
+    maxiter=None,
+    snapshot_every=None,
+    on_nonconvergence="warn",
+    progress=None,
+    start="onset",
+):
+    """Run ``B`` lanes (one per row of ``gammas`` ``(B, M)``) in lockstep with ``jax.vmap``.
+
+    All lanes share ``params`` and start at the earliest lane's onset. Each lane stops on its
+    own condition. Returns a list of ``B`` :class:`SimulationResult`, each equal to the run
+    :func:`simulate` gives for that gamma with the same ``start`` grid index.
+    """
+    require_x64()
+    g = (
+        check_gamma(gammas, lattice, batched=True)
+        if isinstance(lattice, TriangularLattice)
+        else gammas
+    )
+    return _run(
+        lattice,
+        np.asarray(g),
+        params,
+        batched=True,
+        stop_depth=stop_depth,
+        stop_dry_fraction=stop_dry_fraction,
+        max_events=max_events,
+        p_max=p_max,
+        solver=solver,
+        gtol=gtol,
+        maxiter=maxiter,
+        snapshot_every=snapshot_every,
+        on_nonconvergence=on_nonconvergence,
+        progress=progress,
+        start=start,
+    )
+
+
+simulate.__doc__ += _DOC_ARGS
+simulate_batch.__doc__ += _DOC_ARGS

@@ -1,0 +1,143 @@
+"""The triangular lattice: static geometry and index tables.
+
+Convention (fixed, see DESIGN.md section 1):
+
+- Vertex ``(i, j)``, row ``i = 0 .. nx-1`` (row 0 is the free top surface in contact with air,
+  row ``nx-1`` the fixed bottom), column ``j = 0 .. ny-1``, periodic in y with period ``ny``.
+  Vertex index ``n = i*ny + j``.
+- Reference position ``x = i*sqrt(3)/2`` (depth from the top), ``y = j + (i % 2)/2``.
+  Thickness ``H = sqrt(3)(nx-1)/2``. The unit of length is the cell edge.
+- Strip ``i`` (rows ``i`` and ``i+1``) holds ``2*ny`` cells; for each ``j`` the *down* cell (an edge
+  on row ``i``) and then the *up* cell (an edge on row ``i+1``): ``m = i*2*ny + 2*j + (0|1)``.
+- Every cell is equilateral with area ``dV = sqrt(3)/4``.
+
+The lattice holds NumPy arrays only. It is hashable by ``(nx, ny)`` so that it can be a static
+argument of ``jax.jit``; the index tables enter compiled programs as constants.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import cached_property
+
+import numpy as np
+
+__all__ = ["TriangularLattice", "CELL_AREA"]
+
+CELL_AREA = math.sqrt(3.0) / 4.0
+_ROW = math.sqrt(3.0) / 2.0
+
+
+def _check_size(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"{name} must be an integer >= 3, got {value!r}")
+    if value < 3:
+        raise ValueError(f"{name} must be an integer >= 3, got {value}")
+    return int(value)
+
+
+class TriangularLattice:
+    """Triangular lattice of ``nx x ny`` vertices and ``M = 2 ny (nx-1)`` equilateral cells.
+
+    Args:
+      nx: number of vertex rows (depth direction), ``>= 3``.
+      ny: number of vertex columns (periodic direction), ``>= 3``.
+
+    Attributes (all NumPy arrays, reference configuration):
+      positions: ``(N, 2)`` float, vertex ``(x, y)``; x is the depth below the top surface.
+      cells: ``(M, 3)`` int, vertex indices of each cell (counter-clockwise order not assumed).
+      centroids: ``(M, 2)`` float, cell centroids, ``y`` wrapped into ``[0, ny)``.
+      neighbors: ``(M, 3)`` int, edge-sharing cells, ``-1`` where the edge lies on the top or
+        bottom boundary.
+      top_cells: ``(M,)`` bool, cells sharing an edge with the free surface (down cells of strip 0).
+      fixed_vertices: ``(N,)`` bool, the bottom row (``u = 0`` there).
+      shape_gradients: ``(M, 3, 2)`` float, gradients of the linear shape functions,
+        ``B[m, a, beta] = d N_a / d x_beta`` on cell ``m``; the displacement gradient of cell m is
+        ``sum_a u[cells[m, a], alpha] * B[m, a, beta]``.
+      dV: cell area ``sqrt(3)/4``; H: thickness ``sqrt(3)(nx-1)/2``.
+    """
+
+    def __init__(self, nx: int, ny: int):
+        self.nx = _check_size("nx", nx)
+        self.ny = _check_size("ny", ny)
+        self.num_vertices = self.nx * self.ny
+        self.num_cells = 2 * self.ny * (self.nx - 1)
+        self.num_free_vertices = (self.nx - 1) * self.ny
+        self.dV = CELL_AREA
+        self.H = _ROW * (self.nx - 1)
+        self._build()
+
+    # Equality by size only: everything else is a deterministic function of (nx, ny).
+    def __hash__(self) -> int:
+        return hash((TriangularLattice, self.nx, self.ny))
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, TriangularLattice) and (self.nx, self.ny) == (other.nx, other.ny)
+
+    def __repr__(self) -> str:
+        return f"TriangularLattice(nx={self.nx}, ny={self.ny})"
+
+    def _build(self) -> None:
+        nx, ny = self.nx, self.ny
+        i, j = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+        self.positions = np.stack([i * _ROW, j + (i % 2) / 2.0], axis=-1).reshape(-1, 2)
+        self.fixed_vertices = np.zeros(self.num_vertices, dtype=bool)
+        self.fixed_vertices[(nx - 1) * ny :] = True
+
+        cells = np.empty((nx - 1, ny, 2, 3), dtype=np.int64)
+        # Unwrapped reference coordinates (y may exceed ny at the periodic seam) so that every
+        # cell is a proper equilateral triangle for the shape functions.
+        coords = np.empty((nx - 1, ny, 2, 3, 2))
+        for si in range(nx - 1):
+            for jj in range(ny):
+                if si % 2 == 0:
+                    down = ((si, jj), (si, jj + 1), (si + 1, jj))
+                    up = ((si + 1, jj), (si + 1, jj + 1), (si, jj + 1))
+                else:
+                    down = ((si, jj), (si, jj + 1), (si + 1, jj + 1))
+                    up = ((si + 1, jj), (si + 1, jj + 1), (si, jj))
+                for t, tri in enumerate((down, up)):
+                    for a, (vi, vj) in enumerate(tri):
+                        cells[si, jj, t, a] = vi * ny + (vj % ny)
+                        coords[si, jj, t, a] = (vi * _ROW, vj + (vi % 2) / 2.0)
+        self.cells = cells.reshape(-1, 3)
+        coords = coords.reshape(-1, 3, 2)
+
+        cen = coords.mean(axis=1)
+        cen[:, 1] = np.mod(cen[:, 1], ny)
+        self.centroids = cen
+
+        # Linear shape functions N_a(x) = c_a + B_a . x; solving [1 x y] C = I gives B.
+        ones = np.ones((self.num_cells, 3, 1))
+        A = np.concatenate([ones, coords], axis=-1)  # (M, 3, 3)
+        Ainv = np.linalg.inv(A)  # columns: coefficients of N_a
+        self.shape_gradients = np.transpose(Ainv[:, 1:, :], (0, 2, 1)).copy()  # (M, 3, 2)
+
+        self.is_up = np.tile(np.array([False, True]), self.num_cells // 2)
+        self.strip = np.repeat(np.arange(nx - 1), 2 * ny)
+        self.top_cells = (self.strip == 0) & ~self.is_up
+
+        edge_owner: dict[tuple[int, int], list[int]] = {}
+        for m, tri in enumerate(self.cells):
+            for a in range(3):
+                e = tuple(sorted((int(tri[a]), int(tri[(a + 1) % 3]))))
+                edge_owner.setdefault(e, []).append(m)
+        nbr = -np.ones((self.num_cells, 3), dtype=np.int64)
+        for m, tri in enumerate(self.cells):
+            for a in range(3):
+                e = tuple(sorted((int(tri[a]), int(tri[(a + 1) % 3]))))
+                others = [c for c in edge_owner[e] if c != m]
+                if others:
+                    nbr[m, a] = others[0]
+        # Keep the -1 padding at the end of each row.
+        self.neighbors = np.sort(nbr, axis=1)[:, ::-1].copy()
+        self.neighbor_mask = self.neighbors >= 0
+
+    @cached_property
+    def depth_level(self) -> np.ndarray:
+        """``(M,)`` int: ``2*strip`` for down cells, ``2*strip + 1`` for up cells.
+
+        Centroid depth increases strictly with the level; directed paths from the surface visit
+        levels ``0, 1, 2, ...`` in order.
+        """
+        return 2 * self.strip + self.is_up.astype(np.int64)

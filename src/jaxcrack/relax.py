@@ -1,0 +1,400 @@
+"""Mechanical relaxation (P1): minimise J~ over the free vertex displacements at fixed phi, p.
+
+Solvers behind one interface (:func:`relax`), all running under ``jax.jit`` and ``jax.vmap``:
+
+- ``"lbfgs"`` (and ``"auto"``, the default): L-BFGS with a line search that uses directional
+  derivatives only (strong-Wolfe curvature test ``|phi'(a)| <= c2 |phi'(0)|``, bracketing by
+  the sign of ``phi'`` with safeguarded secant steps). DESIGN.md section 3 shows that
+  function-value line searches stall near ``max|grad| ~ 1e-7`` because ``J~`` changes below its
+  rounding there; derivatives keep their precision, so this solver converges to ``1e-10`` and
+  below.
+- ``"jaxopt-lbfgs"`` and ``"jaxopt-ncg"``: jaxopt's LBFGS and NonlinearCG (jaxopt is archived;
+  it is imported lazily). Their stopping test is on the l2 norm of the gradient, which is stricter
+  than ours.
+- ``"optax-lbfgs"``: ``optax.lbfgs`` with its zoom line search inside a ``lax.while_loop``.
+
+Every solver stops on the same criterion, ``max_n |dJ~/du_n| <= gtol`` (an absolute force per
+vertex, in units of ``v_w p_gamma`` per cell edge), and reports :class:`RelaxInfo`. The default
+``gtol`` is justified by the convergence study in ``scripts/convergence_study.py`` (see
+docs/convergence.md).
+"""
+
+from __future__ import annotations
+
+import functools
+import warnings
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from ._checks import require_x64
+from .energy import free_to_full, full_to_free, mechanical_energy
+from .lattice import TriangularLattice
+from .params import Params
+
+__all__ = [
+    "RelaxInfo",
+    "relax",
+    "relax_free",
+    "SOLVERS",
+    "DEFAULT_GTOL",
+    "DEFAULT_MAXITER",
+    "lbfgs_minimize",
+]
+
+SOLVERS = ("auto", "lbfgs", "jaxopt-lbfgs", "jaxopt-ncg", "optax-lbfgs")
+DEFAULT_GTOL = 1e-9
+DEFAULT_MAXITER = 20000
+_MEMORY = 10
+
+
+class RelaxInfo(NamedTuple):
+    """Diagnostics of one relaxation (scalars; batched under vmap).
+
+    iterations: outer iterations; grad_evals: gradient evaluations (line search included);
+    grad_norm: final ``max_n |dJ~/du_n|``; converged: ``grad_norm <= gtol`` and finite.
+    """
+
+    iterations: jax.Array
+    grad_evals: jax.Array
+    grad_norm: jax.Array
+    converged: jax.Array
+
+
+def _inf_norm(g):
+    return jnp.max(jnp.abs(g))
+
+
+# --------------------------------------------------------------------------------------------
+# L-BFGS with a derivative-only line search
+# --------------------------------------------------------------------------------------------
+
+
+class _LSState(NamedTuple):
+    a: jax.Array
+    a_lo: jax.Array
+    d_lo: jax.Array
+    g_lo: jax.Array
+    a_hi: jax.Array
+    d_hi: jax.Array
+    g_acc: jax.Array
+    a_acc: jax.Array
+    done: jax.Array
+    n: jax.Array
+
+
+def _line_search(grad_fn, x, d, dphi0, a0, c2=0.9, max_evals=30):
+    """Find ``a`` with ``|phi'(a)| <= c2 |phi'(0)|`` for ``phi(a) = J(x + a d)`` from ``phi'``.
+
+    Returns ``(a, g(x + a d), evaluations, success)``. On failure it returns the largest step
+    known to lie on the descending side (``a_lo``; 0 if none), so a failed search never
+    climbs.
+    """
+    inf = jnp.array(jnp.inf, dtype=x.dtype)
+    zero = jnp.zeros((), x.dtype)
+    init = _LSState(
+        a=a0,
+        a_lo=zero,
+        d_lo=dphi0,
+        g_lo=jnp.zeros_like(x),
+        a_hi=inf,
+        d_hi=zero,
+        g_acc=jnp.zeros_like(x),
+        a_acc=zero,
+        done=jnp.array(False),
+        n=jnp.array(0),
+    )
+
+    def cond(s):
+        return (~s.done) & (s.n < max_evals)
+
+    def body(s):
+        g = grad_fn(x + s.a * d)
+        dphi = jnp.vdot(g, d)
+        ok = jnp.abs(dphi) <= c2 * jnp.abs(dphi0)
+        descending = dphi < 0
+        a_lo = jnp.where(~ok & descending, s.a, s.a_lo)
+        d_lo = jnp.where(~ok & descending, dphi, s.d_lo)
+        g_lo = jnp.where(~ok & descending, g, s.g_lo)
+        a_hi = jnp.where(~ok & ~descending, s.a, s.a_hi)
+        d_hi = jnp.where(~ok & ~descending, dphi, s.d_hi)
+        bracketed = jnp.isfinite(a_hi)
+        width = a_hi - a_lo
+        secant = a_lo - d_lo * width / jnp.where(d_hi != d_lo, d_hi - d_lo, 1.0)
+        secant = jnp.clip(secant, a_lo + 0.1 * width, a_hi - 0.1 * width)
+        nxt = jnp.where(bracketed, secant, 4.0 * s.a)
+        # A non-finite gradient is treated as an overshoot: shrink towards a_lo.
+        finite = jnp.isfinite(dphi)
+        a_hi = jnp.where(finite, a_hi, s.a)
+        d_hi = jnp.where(finite, d_hi, jnp.abs(dphi0))
+        nxt = jnp.where(finite, nxt, 0.5 * (a_lo + s.a))
+        ok = ok & finite
+        return _LSState(
+            a=nxt,
+            a_lo=a_lo,
+            d_lo=d_lo,
+            g_lo=g_lo,
+            a_hi=a_hi,
+            d_hi=d_hi,
+            g_acc=jnp.where(ok, g, s.g_acc),
+            a_acc=jnp.where(ok, s.a, s.a_acc),
+            done=ok,
+            n=s.n + 1,
+        )
+
+    s = lax.while_loop(cond, body, init)
+    a = jnp.where(s.done, s.a_acc, s.a_lo)
+    g = jnp.where(s.done, s.g_acc, s.g_lo)
+    return a, g, s.n, s.done
+
+
+class _LBFGSState(NamedTuple):
+    x: jax.Array
+    g: jax.Array
+    S: jax.Array
+    Y: jax.Array
+    rho: jax.Array
+    count: jax.Array
+    it: jax.Array
+    nge: jax.Array
+    stalled: jax.Array
+
+
+def _two_loop(g, S, Y, rho, count, m):
+    newest = (count - 1) % m
+    order = (newest - jnp.arange(m)) % m  # newest to oldest
+
+    def first(q, i):
+        a = rho[i] * jnp.vdot(S[i], q)
+        return q - a * Y[i], a
+
+    q, alphas = lax.scan(first, g, order)
+    sy = jnp.vdot(S[newest], Y[newest])
+    yy = jnp.vdot(Y[newest], Y[newest])
+    scale = jnp.where((count > 0) & (yy > 0), sy / jnp.where(yy > 0, yy, 1.0), 1.0)
+    r = scale * q
+
+    def second(r, ia):
+        i, a = ia
+        b = rho[i] * jnp.vdot(Y[i], r)
+        return r + S[i] * (a - b), None
+
+    r, _ = lax.scan(second, r, (order[::-1], alphas[::-1]))
+    return -r
+
+
+def lbfgs_minimize(grad_fn, x0, gtol, maxiter, memory: int = _MEMORY, first_step: float = 1e-3):
+    """Minimise a function given only its gradient ``grad_fn`` (pure, jit/vmap-safe).
+
+    Args:
+      grad_fn: ``x -> dJ/dx``, same shape as ``x0`` (1-D).
+      x0: ``(n,)`` start.
+      gtol: stop when ``max|g| <= gtol``.
+      maxiter: cap on outer iterations.
+      memory: number of stored curvature pairs.
+      first_step: length (max-norm) of the first, steepest-descent trial step.
+    Returns:
+      ``(x, RelaxInfo)``.
+    """
+    n = x0.shape[0]
+    g0 = grad_fn(x0)
+    init = _LBFGSState(
+        x=x0,
+        g=g0,
+        S=jnp.zeros((memory, n), x0.dtype),
+        Y=jnp.zeros((memory, n), x0.dtype),
+        rho=jnp.zeros((memory,), x0.dtype),
+        count=jnp.array(0),
+        it=jnp.array(0),
+        nge=jnp.array(1),
+        stalled=jnp.array(False),
+    )
+
+    def cond(s):
+        gn = _inf_norm(s.g)
+        return (gn > gtol) & jnp.isfinite(gn) & (s.it < maxiter) & ~s.stalled
+
+    def body(s):
+        d = _two_loop(s.g, s.S, s.Y, s.rho, s.count, memory)
+        dphi0 = jnp.vdot(s.g, d)
+        gn = _inf_norm(s.g)
+        sd = -s.g * (first_step / jnp.where(gn > 0, gn, 1.0))
+        fresh = (s.count == 0) | ~(dphi0 < 0) | ~jnp.isfinite(dphi0)
+        d = jnp.where(fresh, sd, d)
+        dphi0 = jnp.where(fresh, jnp.vdot(s.g, sd), dphi0)
+        a, g_new, nev, ok = _line_search(grad_fn, s.x, d, dphi0, jnp.ones((), s.x.dtype))
+        step = a * d
+        y = g_new - s.g
+        sy = jnp.vdot(step, y)
+        good = ok & (sy > 1e-14 * jnp.sqrt(jnp.vdot(step, step) * jnp.vdot(y, y)))
+        slot = s.count % memory
+        S = jnp.where(good, s.S.at[slot].set(step), s.S)
+        Y = jnp.where(good, s.Y.at[slot].set(y), s.Y)
+        rho = jnp.where(good, s.rho.at[slot].set(1.0 / jnp.where(sy != 0, sy, 1.0)), s.rho)
+        moved = a > 0
+        # A failed search from a fresh (steepest-descent) start cannot make progress: stop and
+        # report non-convergence rather than spin until maxiter.
+        reset = ~ok
+        count = jnp.where(good, s.count + 1, jnp.where(reset, 0, s.count))
+        S = jnp.where(reset, jnp.zeros_like(S), S)
+        Y = jnp.where(reset, jnp.zeros_like(Y), Y)
+        rho = jnp.where(reset, jnp.zeros_like(rho), rho)
+        return _LBFGSState(
+            x=jnp.where(moved, s.x + step, s.x),
+            g=jnp.where(moved, g_new, s.g),
+            S=S,
+            Y=Y,
+            rho=rho,
+            count=count,
+            it=s.it + 1,
+            nge=s.nge + nev,
+            stalled=~moved & fresh,
+        )
+
+    s = lax.while_loop(cond, body, init)
+    gn = _inf_norm(s.g)
+    info = RelaxInfo(s.it, s.nge, gn, (gn <= gtol) & jnp.all(jnp.isfinite(s.x)))
+    return s.x, info
+
+
+# --------------------------------------------------------------------------------------------
+# Library solvers
+# --------------------------------------------------------------------------------------------
+
+
+def _import_jaxopt():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        import jaxopt
+    return jaxopt
+
+
+def _jaxopt_minimize(kind, fun, grad_fn, x0, gtol, maxiter):
+    jaxopt = _import_jaxopt()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        if kind == "jaxopt-lbfgs":
+            solver = jaxopt.LBFGS(fun=fun, maxiter=maxiter, tol=gtol, history_size=_MEMORY)
+        else:
+            solver = jaxopt.NonlinearCG(fun=fun, maxiter=maxiter, tol=gtol)
+        x, state = solver.run(x0)
+    gn = _inf_norm(grad_fn(x))
+    info = RelaxInfo(
+        jnp.asarray(state.iter_num),
+        jnp.asarray(state.num_grad_eval) + 1,
+        gn,
+        (gn <= gtol) & jnp.all(jnp.isfinite(x)),
+    )
+    return x, info
+
+
+def _optax_minimize(fun, grad_fn, x0, gtol, maxiter):
+    import optax
+
+    opt = optax.lbfgs(memory_size=_MEMORY)
+    vg = optax.value_and_grad_from_state(fun)
+
+    def cond(c):
+        x, state, it, nge, gn = c
+        return (gn > gtol) & jnp.isfinite(gn) & (it < maxiter)
+
+    def body(c):
+        x, state, it, nge, _ = c
+        value, grad = vg(x, state=state)
+        updates, state = opt.update(grad, state, x, value=value, grad=grad, value_fn=fun)
+        x = optax.apply_updates(x, updates)
+        steps = optax.tree.get(state, "num_linesearch_steps")
+        g_next = optax.tree.get(state, "grad")
+        return x, state, it + 1, nge + steps, _inf_norm(g_next)
+
+    state = opt.init(x0)
+    carry = (x0, state, jnp.array(0), jnp.array(1), _inf_norm(grad_fn(x0)))
+    x, state, it, nge, _ = lax.while_loop(cond, body, carry)
+    gn = _inf_norm(grad_fn(x))
+    return x, RelaxInfo(it, nge, gn, (gn <= gtol) & jnp.all(jnp.isfinite(x)))
+
+
+# --------------------------------------------------------------------------------------------
+# Interface
+# --------------------------------------------------------------------------------------------
+
+
+def relax_free(lattice, x0, phi, p, params, solver="auto", gtol=DEFAULT_GTOL, maxiter=None):
+    """Pure relaxation on the free-vertex vector ``x`` ``(2 N_free,)``; returns ``(x, info)``.
+
+    This is the traced building block used inside jitted steps; :func:`relax` is the validated
+    public wrapper. ``solver``, ``gtol`` and ``maxiter`` must be static Python values.
+    """
+    if maxiter is None:
+        maxiter = DEFAULT_MAXITER
+    phi = jnp.asarray(phi, dtype=jnp.float64)
+
+    def fun(x):
+        return mechanical_energy(lattice, free_to_full(lattice, x), phi, p, params)
+
+    grad_fn = jax.grad(fun)
+    if solver in ("auto", "lbfgs"):
+        return lbfgs_minimize(grad_fn, x0, gtol, maxiter)
+    if solver in ("jaxopt-lbfgs", "jaxopt-ncg"):
+        return _jaxopt_minimize(solver, fun, grad_fn, x0, gtol, maxiter)
+    if solver == "optax-lbfgs":
+        return _optax_minimize(fun, grad_fn, x0, gtol, maxiter)
+    raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+
+
+@functools.partial(jax.jit, static_argnames=("lattice", "solver", "gtol", "maxiter"))
+def _relax_jit(lattice, u0, phi, p, params, solver, gtol, maxiter):
+    x, info = relax_free(lattice, full_to_free(lattice, u0), phi, p, params, solver, gtol, maxiter)
+    return free_to_full(lattice, x), info
+
+
+def check_solver_options(solver, gtol, maxiter):
+    """Validate the static relaxation options (raises ``ValueError`` naming the parameter)."""
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+    if not (isinstance(gtol, (int, float)) and gtol > 0):
+        raise ValueError(f"gtol must be a float > 0, got {gtol!r}")
+    if maxiter is not None and (
+        isinstance(maxiter, bool) or not isinstance(maxiter, int) or maxiter < 1
+    ):
+        raise ValueError(f"maxiter must be an integer >= 1, got {maxiter!r}")
+
+
+def relax(
+    lattice: TriangularLattice,
+    u0,
+    phi,
+    p,
+    params: Params,
+    *,
+    solver: str = "auto",
+    gtol: float = DEFAULT_GTOL,
+    maxiter: int | None = None,
+):
+    """Relax the vertex displacements at fixed ``phi`` and ``p`` (procedure P1 of the paper).
+
+    Args:
+      lattice: :class:`TriangularLattice`.
+      u0: ``(N, 2)`` warm start (bottom-row entries are ignored and returned as 0).
+      phi: ``(M,)`` 0 wet / 1 dry.
+      p: scalar pressure ``p~``.
+      params: :class:`Params`.
+      solver: one of :data:`SOLVERS`; ``"auto"`` picks the fastest accurate solver.
+      gtol: stop when ``max_n |dJ~/du_n| <= gtol``.
+      maxiter: iteration cap (default 20000).
+    Returns:
+      ``(u, info)``: relaxed ``(N, 2)`` displacements and :class:`RelaxInfo`.
+
+    Jit- and vmap-compatible; the function itself is jitted with the lattice and options static.
+    """
+    require_x64()
+    check_solver_options(solver, gtol, maxiter)
+    u0 = jnp.asarray(u0, dtype=jnp.float64)
+    if u0.shape[-2:] != (lattice.num_vertices, 2):
+        raise ValueError(f"u0 must have shape ({lattice.num_vertices}, 2), got {u0.shape}")
+    phi = jnp.asarray(phi, dtype=jnp.float64)
+    if phi.shape[-1:] != (lattice.num_cells,):
+        raise ValueError(f"phi must have shape ({lattice.num_cells},), got {phi.shape}")
+    return _relax_jit(lattice, u0, phi, p, params, solver, float(gtol), maxiter)
