@@ -1,0 +1,386 @@
+"""Figures in the style of the paper (S. Kitsunezaki, PRE 87, 052805 (2013)).
+
+- :func:`plot_snapshot`: a deformed-lattice snapshot as in Figs. 3 and 4 (gray scale of the
+  volumetric strain, dry cells outlined in bold, ``(p-1)/dgamma`` in a corner).
+- :func:`plot_drying_curves`: dry fraction and ``X_max`` against ``(p-1)/dgamma`` (Fig. 2).
+- :func:`plot_delta_x`: ``Delta X`` against ``X_0`` on log-log axes with the fitted ``alpha'``
+  (Figs. 6 and 7).
+- :func:`save_figure`: write a figure as PNG and PDF.
+
+Only the object-oriented matplotlib API is used (:class:`matplotlib.figure.Figure`); importing this
+module does not import ``pyplot`` or select a backend, so it is safe on headless machines. Each
+plot function draws into ``ax`` when given and otherwise makes a new ``Figure``; it returns the
+figure it drew into.
+
+Plot coordinates: the horizontal axis is ``y`` (periodic direction), the vertical axis is the
+depth ``x`` pointing *down*, so the free top surface (row 0) is at the top of the picture.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "cell_polygons",
+    "volumetric_strain_np",
+    "plot_snapshot",
+    "plot_drying_curves",
+    "plot_delta_x",
+    "save_figure",
+]
+
+# Above this many cells the filled triangles are rasterised in vector output (PDF size).
+_RASTER_CELLS = 5000
+
+
+def _new_axes(figsize):
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize, layout="constrained")
+    return fig, fig.add_subplot()
+
+
+def _tex_num(v) -> str:
+    """``v`` for mathtext: ``10^{4}``, ``2\\times10^{4}``, or plain decimals for moderate values."""
+    v = float(v)
+    if v == 0 or 1e-3 <= abs(v) < 1e3:
+        return f"{v:.3g}"
+    mant, ex = f"{v:.2e}".split("e")
+    mant = mant.rstrip("0").rstrip(".")
+    ex = int(ex)
+    return f"10^{{{ex}}}" if mant == "1" else f"{mant}\\times10^{{{ex}}}"
+
+
+def _param_text(params) -> str:
+    return (
+        rf"$\tilde K = {_tex_num(params.K)}$, $\tilde G = {_tex_num(params.G)}$, "
+        rf"$\Delta\gamma = {_tex_num(params.dgamma)}$"
+    )
+
+
+def _reduced_pressure(p, dgamma):
+    return (np.asarray(p, dtype=np.float64) - 1.0) / float(dgamma)
+
+
+def volumetric_strain_np(lattice, u) -> np.ndarray:
+    """``tr U_m`` per cell in NumPy, ``(M,)``, from vertex displacements ``u`` ``(N, 2)``.
+
+    Same as :func:`jaxcrack.volumetric_strain` (bottom-row displacements taken as 0), without
+    dispatching to JAX.
+    """
+    u = np.asarray(u, dtype=np.float64)
+    if u.shape != (lattice.num_vertices, 2):
+        raise ValueError(f"u must have shape (N, 2) = ({lattice.num_vertices}, 2), got {u.shape}")
+    u = np.where(lattice.fixed_vertices[:, None], 0.0, u)
+    uc = u[lattice.cells]  # (M, 3, 2)
+    B = lattice.shape_gradients  # (M, 3, 2)
+    return np.einsum("mai,mai->m", uc, B)
+
+
+def cell_polygons(lattice, u=None, scale: float = 1.0) -> np.ndarray:
+    """Triangles of the (deformed) lattice in plot coordinates, ``(M, 3, 2)``.
+
+    Column 0 is ``y`` (horizontal), column 1 the depth ``x`` (plotted downward). Cells across the
+    periodic seam are unwrapped: their vertices with ``y < ny/2`` are shifted by ``+ny`` so that
+    each triangle is drawn whole, sticking out past ``y = ny`` instead of spanning the picture.
+
+    Args:
+      lattice: :class:`~jaxcrack.TriangularLattice`.
+      u: ``(N, 2)`` displacements ``(u_x, u_y)`` or ``None`` for the reference lattice.
+      scale: magnification of the displacements (the paper uses 5).
+    """
+    ref = lattice.positions[lattice.cells].copy()  # (M, 3, 2) as (x, y)
+    y = ref[..., 1]
+    seam = (y.max(axis=1) - y.min(axis=1)) > lattice.ny / 2
+    y[seam] = np.where(y[seam] < lattice.ny / 2, y[seam] + lattice.ny, y[seam])
+    if u is not None:
+        u = np.asarray(u, dtype=np.float64)
+        if u.shape != (lattice.num_vertices, 2):
+            raise ValueError(
+                f"u must have shape (N, 2) = ({lattice.num_vertices}, 2), got {u.shape}"
+            )
+        u = np.where(lattice.fixed_vertices[:, None], 0.0, u)
+        ref = ref + float(scale) * u[lattice.cells]
+    return ref[..., ::-1].copy()
+
+
+def plot_snapshot(
+    lattice,
+    u,
+    phi,
+    p,
+    params,
+    *,
+    scale: float = 5.0,
+    ax=None,
+    dU=None,
+    colorbar: bool = True,
+    edges: bool | None = None,
+    label: str | None = None,
+):
+    """Snapshot of the deformed lattice in the style of the paper's Figs. 3 and 4.
+
+    Vertices are drawn at ``positions + scale * u``. Each cell is filled with its volumetric
+    strain ``tr U`` on a gray scale over ``[U_i - dU, U_i + dU]`` (black = most compressed,
+    values outside are clipped), where ``U_i`` is the isotropic strain of eq. (Ui) at ``p`` and
+    ``dU = 1/(6 sqrt(10 K))`` as in the caption of Fig. 3. Dry cells are outlined in bold;
+    ``(p-1)/dgamma`` is written in the lower-left corner. The top surface is at the top.
+
+    Args:
+      lattice: :class:`~jaxcrack.TriangularLattice`.
+      u: ``(N, 2)`` displacements (scaled units).
+      phi: ``(M,)`` dry mask (1/True dry).
+      p: scaled pressure ``p~`` of the state.
+      params: :class:`~jaxcrack.Params` (``K``, ``nu``, ``dgamma`` used).
+      scale: magnification of the displacements (paper: 5).
+      ax: matplotlib axes to draw into; a new figure when ``None``.
+      dU: half-width of the gray scale; default ``1/(6 sqrt(10 K))``.
+      colorbar: add a labelled colorbar.
+      edges: draw thin cell edges; default when the lattice has at most 6400 cells.
+      label: corner text; default ``(p-1)/dgamma`` formatted with two decimals.
+
+    Returns:
+      The matplotlib figure drawn into.
+    """
+    from matplotlib.collections import PolyCollection
+    from matplotlib.colors import Normalize
+
+    from . import analytic
+
+    phi = np.asarray(phi)
+    if phi.shape != (lattice.num_cells,):
+        raise ValueError(f"phi must have shape (M,) = ({lattice.num_cells},), got {phi.shape}")
+    dry = phi > 0.5
+    K = float(params.K)
+    nu = float(params.nu)
+    p = float(p)
+    if dU is None:
+        dU = 1.0 / (6.0 * math.sqrt(10.0 * K))
+    Ui = float(analytic.U_i(p, K, nu))
+    tr = volumetric_strain_np(lattice, u)
+    polys = cell_polygons(lattice, u, scale)
+
+    if ax is None:
+        aspect = (lattice.H + 1.0) / (lattice.ny + 0.5)
+        fig, ax = _new_axes((6.4, max(2.5, 5.4 * aspect) + 0.4))
+    else:
+        fig = ax.figure
+    if edges is None:
+        edges = lattice.num_cells <= 6400
+    many = lattice.num_cells > _RASTER_CELLS
+    norm = Normalize(vmin=Ui - dU, vmax=Ui + dU, clip=False)
+    fill = PolyCollection(
+        polys,
+        array=tr,
+        cmap="gray",
+        norm=norm,
+        # Without edges, a thin face-coloured edge hides the antialiasing seams.
+        edgecolors=(0.35, 0.35, 0.35) if edges else "face",
+        linewidths=0.15 if edges else 0.3,
+        rasterized=many,
+    )
+    ax.add_collection(fill)
+    if np.any(dry):
+        ax.add_collection(
+            PolyCollection(
+                polys[dry],
+                facecolors="none",
+                edgecolors="tab:red",
+                linewidths=1.4 if lattice.num_cells <= 6400 else 0.8,
+                joinstyle="round",
+            )
+        )
+    lo = polys.reshape(-1, 2).min(axis=0)
+    hi = polys.reshape(-1, 2).max(axis=0)
+    pad = 0.3
+    ax.set_xlim(lo[0] - pad, hi[0] + pad)
+    ax.set_ylim(hi[1] + pad, lo[1] - pad)  # depth increases downward
+    ax.set_aspect("equal")
+    ax.set_xlabel(r"$y$ (cell edges)")
+    ax.set_ylabel(r"depth $x$ (cell edges)")
+    if label is None:
+        label = f"{_reduced_pressure(p, params.dgamma):.2f}"
+    ax.text(
+        0.015,
+        0.015,
+        label,
+        transform=ax.transAxes,
+        ha="left",
+        va="bottom",
+        fontsize=11,
+        bbox=dict(boxstyle="round,pad=0.2", facecolor="white", edgecolor="0.5", alpha=0.85),
+    )
+    if colorbar:
+        cb = fig.colorbar(fill, ax=ax, extend="both", shrink=0.9, pad=0.02)
+        cb.set_label(r"volumetric strain $\tilde u_{\alpha\alpha}$")
+        cb.ax.axhline(Ui, color="tab:blue", lw=1.0)
+        cb.formatter.set_useOffset(False)
+        cb.update_ticks()
+    n_dry = int(dry.sum())
+    ax.set_title(
+        rf"$N_x \times N_y = {lattice.nx} \times {lattice.ny}$, {_param_text(params)}; "
+        rf"{n_dry} dry (red), $u \times {scale:g}$",
+        fontsize=8,
+    )
+    return fig
+
+
+def plot_drying_curves(result, ax=None):
+    """Dry fraction and ``X_max`` against ``(p-1)/dgamma`` (the graph of the paper's Fig. 2).
+
+    Both are dimensionless in ``[0, 1]`` and share the vertical axis. Each event is one point
+    (after the flip), so the many flips at one pressure appear as vertical runs.
+
+    Args:
+      result: :class:`~jaxcrack.SimulationResult`.
+      ax: axes to draw into; a new figure when ``None``.
+
+    Returns:
+      The matplotlib figure drawn into.
+    """
+    if ax is None:
+        fig, ax = _new_axes((6.0, 4.2))
+    else:
+        fig = ax.figure
+    params = result.params
+    x = _reduced_pressure(result.events.p, params.dgamma)
+    obs = result.observables
+    if x.size:
+        style = dict(lw=1.5, marker=".", ms=3 if x.size < 500 else 0, drawstyle="steps-post")
+        ax.plot(
+            x, np.asarray(obs.dry_fraction), color="k", label=r"dry fraction $\bar\phi$", **style
+        )
+        ax.plot(x, np.asarray(obs.X_max), color="tab:red", label=r"$X_{max}$", **style)
+        ax.legend(loc="best")
+    else:
+        ax.text(0.5, 0.5, "no events", transform=ax.transAxes, ha="center", va="center")
+    ax.set_xlabel(r"$(\tilde p - 1)/\Delta\gamma$")
+    ax.set_ylabel(r"$\bar\phi$,  $X_{max}$")
+    ax.set_ylim(bottom=0.0)
+    ax.grid(alpha=0.3)
+    lat = result.lattice
+    ax.set_title(
+        rf"{_param_text(params)}, $N_x \times N_y = {lat.nx} \times {lat.ny}$ "
+        rf"({result.n_events} events, stop: {result.stop_reason.replace('_', ' ')})",
+        fontsize=9,
+    )
+    return fig
+
+
+def _first_per_x0(X0, X1):
+    """``{X_0: X_1}`` at the first event reaching each value of ``X_0`` (rounded)."""
+    out = {}
+    for a, b in zip(np.round(X0, 10), X1, strict=True):
+        out.setdefault(float(a), float(b))
+    return out
+
+
+def plot_delta_x(results_or_result, ax=None, x0_max: float = 1.0):
+    """``Delta X = sqrt(2 X_1 - X_0^2)`` against ``X_0`` on log-log axes (paper, Fig. 6).
+
+    With several results, ``X_1`` is averaged over runs at equal ``X_0`` (the paper averages
+    ``X_1`` over eight runs), using the first event of each run that reaches that ``X_0``; the
+    single runs are drawn faintly. ``alpha'`` is fitted by
+    :func:`jaxcrack.observables.alpha_prime` on ``0 < X_0 < x0_max`` and shown in the legend
+    with its standard error. Moments are the area-weighted ones of
+    :mod:`jaxcrack.observables` (``X_0`` is the mean dry depth in cell edges).
+
+    Args:
+      results_or_result: a :class:`~jaxcrack.SimulationResult` or a sequence of them.
+      ax: axes to draw into; a new figure when ``None``.
+      x0_max: upper end of the fit window.
+
+    Returns:
+      The matplotlib figure drawn into.
+    """
+    from .observables import alpha_prime, delta_x
+
+    if isinstance(results_or_result, Sequence):
+        results = list(results_or_result)
+    else:
+        results = [results_or_result]
+    if not results:
+        raise ValueError("plot_delta_x needs at least one result")
+    if ax is None:
+        fig, ax = _new_axes((5.6, 4.4))
+    else:
+        fig = ax.figure
+
+    tables = [
+        _first_per_x0(np.asarray(r.observables.X_0), np.asarray(r.observables.X_1)) for r in results
+    ]
+    if len(results) > 1:
+        for t in tables:
+            x0 = np.array(list(t))
+            dx = np.asarray(delta_x(x0, np.array(list(t.values()))))
+            keep = (x0 > 0) & (dx > 0)
+            ax.plot(x0[keep], dx[keep], "-", color="0.75", lw=0.7, zorder=1)
+    keys = sorted(set().union(*tables))
+    X0 = np.array(keys, dtype=np.float64)
+    X1 = np.array([np.mean([t[k] for t in tables if k in t]) for k in keys], dtype=np.float64)
+    DX = np.asarray(delta_x(X0, X1), dtype=np.float64)
+    show = (X0 > 0) & (DX > 0)
+    what = f"mean of {len(results)} runs" if len(results) > 1 else "simulation"
+    ax.plot(X0[show], DX[show], "o", ms=3, color="k", label=what, zorder=3)
+
+    try:
+        alpha, err = alpha_prime(X0, DX, x0_max=x0_max)
+    except ValueError:
+        alpha = None
+    if alpha is not None:
+        ok = np.isfinite(X0) & np.isfinite(DX) & (X0 > 0) & (X0 < x0_max) & (DX > 0)
+        lu, lv = np.log(X0[ok]), np.log(DX[ok])
+        c = lv.mean() - alpha * lu.mean()
+        xs = np.array([X0[ok].min(), X0[ok].max()])
+        err_txt = "" if not np.isfinite(err) else rf" \pm {err:.2f}"
+        ax.plot(
+            xs,
+            np.exp(c) * xs**alpha,
+            "-",
+            color="tab:red",
+            lw=2,
+            label=rf"fit $X_0 < {x0_max:g}$: $\alpha' = {alpha:.2f}{err_txt}$",
+            zorder=4,
+        )
+    else:
+        ax.plot([], [], " ", label=rf"$\alpha'$: too few points with $X_0 < {x0_max:g}$")
+    if np.any(show):
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.axvline(x0_max, color="0.5", ls=":", lw=1)
+    else:
+        ax.text(0.5, 0.5, r"no points with $\Delta X > 0$", transform=ax.transAxes, ha="center")
+    ax.set_xlabel(r"$X_0$ (mean dry depth, cell edges)")
+    ax.set_ylabel(r"$\Delta X = \sqrt{2X_1 - X_0^2}$")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(loc="upper left")
+    p0 = results[0].params
+    ax.set_title(
+        _param_text(p0),
+        fontsize=9,
+    )
+    return fig
+
+
+def save_figure(fig, path_without_ext, formats=("png", "pdf"), *, dpi: int = 150) -> list[Path]:
+    """Write ``fig`` to ``path_without_ext.<fmt>`` for each format; parent folders are created.
+
+    Returns:
+      The paths written, in the order of ``formats``.
+    """
+    if isinstance(formats, str):
+        formats = (formats,)
+    base = Path(os.fspath(path_without_ext))
+    base.parent.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for fmt in formats:
+        fmt = fmt.lstrip(".").lower()
+        path = base.with_name(f"{base.name}.{fmt}")
+        fig.savefig(path, format=fmt, dpi=dpi)
+        paths.append(path)
+    return paths

@@ -1,0 +1,118 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxcrack as jc
+from jaxcrack import analytic
+
+
+def _perturbed_start(lat, p, K, G, nu, seed=1):
+    ua = analytic.uniaxial_displacement(lat, p, K, G, nu)
+    noise = 1e-4 * jax.random.normal(jax.random.key(seed), ua.shape)
+    return ua, 0.8 * ua + noise
+
+
+@pytest.mark.parametrize("nu", [2.0, 1.5])
+@pytest.mark.parametrize("K,G,p", [(1e4, 1e3, 1.0), (1e5, 2e4, 1.002), (1e3, 1e3, 1.05)])
+def test_all_wet_relaxes_to_uniaxial_Ua(nu, K, G, p):
+    """eq. (Ua): u_xx = U_a, u_yy = u_xy = 0 in every cell, to 1e-9 relative."""
+    lat = jc.TriangularLattice(6, 6)
+    prm = jc.Params(K, G, 1e-3, nu=nu)
+    ua, u0 = _perturbed_start(lat, p, K, G, nu)
+    u, info = jc.relax(lat, u0, jnp.zeros(lat.num_cells), p, prm, gtol=1e-11)
+    assert bool(info.converged)
+    Ua = float(analytic.U_a(p, K, G, nu))
+    U = jc.strain(lat, u)
+    assert np.max(np.abs(U[:, 0, 0] / Ua - 1)) < 1e-9
+    assert np.max(np.abs(U[:, 1, 1])) < 1e-9 * abs(Ua)
+    assert np.max(np.abs(U[:, 0, 1])) < 1e-9 * abs(Ua)
+    assert np.all(np.asarray(u)[lat.fixed_vertices] == 0)
+
+
+@pytest.mark.parametrize("solver", ["lbfgs", "jaxopt-lbfgs", "optax-lbfgs"])
+def test_solvers_agree_after_a_flip(solver):
+    lat = jc.TriangularLattice(6, 6)
+    K, G, p = 1e4, 1e3, 1.0
+    prm = jc.Params(K, G, 1e-3)
+    ua = analytic.uniaxial_displacement(lat, p, K, G)
+    phi = jnp.zeros(lat.num_cells).at[2].set(1.0)
+    ref, info_ref = jc.relax(lat, ua, phi, p, prm, solver="lbfgs", gtol=1e-12)
+    assert bool(info_ref.converged)
+    u, info = jc.relax(lat, ua, phi, p, prm, solver=solver, gtol=1e-9)
+    assert bool(info.converged), info
+    assert float(info.grad_norm) <= 1e-9
+    assert int(info.grad_evals) >= int(info.iterations) >= 1
+    tr_ref = jc.volumetric_strain(lat, ref)
+    tr = jc.volumetric_strain(lat, u)
+    # The dry cell loses the pore pressure and springs back towards tr U = 0 (it stays a little
+    # compressed because its wet neighbours clamp it); the wet cells stay near U_a.
+    Ua = float(analytic.U_a(p, K, G))
+    assert Ua / 4 < float(tr_ref[2]) < 0
+    wet = np.asarray(phi) == 0
+    assert np.all(np.abs(np.asarray(tr_ref)[wet] / Ua - 1) < 0.2)
+    assert np.max(np.abs(tr - tr_ref)) < 1e-7
+
+
+def test_jaxopt_ncg_reports_its_state_honestly():
+    """jaxopt's NonlinearCG stalls (DESIGN.md section 3); it must say so, not claim success."""
+    lat = jc.TriangularLattice(5, 5)
+    prm = jc.Params(1e4, 1e3, 1e-3)
+    ua = analytic.uniaxial_displacement(lat, 1.0, 1e4, 1e3)
+    phi = jnp.zeros(lat.num_cells).at[0].set(1.0)
+    u, info = jc.relax(lat, ua, phi, 1.0, prm, solver="jaxopt-ncg", gtol=1e-9, maxiter=300)
+    g = jax.grad(jc.mechanical_energy, argnums=1)(lat, u, phi, 1.0, prm)
+    gn = float(jnp.max(jnp.abs(jnp.where(jnp.asarray(lat.fixed_vertices)[:, None], 0, g))))
+    assert np.isclose(float(info.grad_norm), gn, rtol=1e-10)
+    assert bool(info.converged) == (gn <= 1e-9)
+
+
+def test_nonconvergence_is_flagged():
+    lat = jc.TriangularLattice(5, 5)
+    prm = jc.Params(1e4, 1e3, 1e-3)
+    ua = analytic.uniaxial_displacement(lat, 1.0, 1e4, 1e3)
+    phi = jnp.zeros(lat.num_cells).at[0].set(1.0)
+    for solver in ("lbfgs", "jaxopt-lbfgs", "optax-lbfgs"):
+        _, info = jc.relax(lat, ua, phi, 1.0, prm, solver=solver, maxiter=3)
+        assert not bool(info.converged)
+        assert int(info.iterations) <= 3
+        assert float(info.grad_norm) > 1e-9
+
+
+def test_converged_start_costs_one_gradient():
+    lat = jc.TriangularLattice(5, 5)
+    prm = jc.Params(1e4, 1e3, 1e-3)
+    ua = analytic.uniaxial_displacement(lat, 1.0, 1e4, 1e3)
+    _, info = jc.relax(lat, ua, jnp.zeros(lat.num_cells), 1.0, prm)
+    assert int(info.iterations) == 0 and int(info.grad_evals) == 1 and bool(info.converged)
+
+
+def test_relax_vmaps_over_K():
+    lat = jc.TriangularLattice(5, 5)
+    phi = jnp.zeros(lat.num_cells).at[1].set(1.0)
+    Ks = jnp.array([1e4, 3e4])
+
+    def one(K):
+        ua = analytic.uniaxial_displacement(lat, 1.0, K, 1e3)
+        return jc.relax(lat, ua, phi, 1.0, jc.Params(K, 1e3, 1e-3), gtol=1e-11)[0]
+
+    batched = jax.vmap(one)(Ks)
+    for k, K in enumerate(Ks):
+        assert np.allclose(batched[k], one(float(K)), rtol=0, atol=1e-12)
+
+
+def test_bad_solver_options():
+    lat = jc.TriangularLattice(4, 4)
+    prm = jc.Params(1e4, 1e3, 1e-3)
+    u = jnp.zeros((lat.num_vertices, 2))
+    phi = jnp.zeros(lat.num_cells)
+    with pytest.raises(ValueError, match="solver"):
+        jc.relax(lat, u, phi, 1.0, prm, solver="newton-magic")
+    with pytest.raises(ValueError, match="gtol"):
+        jc.relax(lat, u, phi, 1.0, prm, gtol=-1.0)
+    with pytest.raises(ValueError, match="maxiter"):
+        jc.relax(lat, u, phi, 1.0, prm, maxiter=0)
+    with pytest.raises(ValueError, match="u0"):
+        jc.relax(lat, u[:-1], phi, 1.0, prm)
+    with pytest.raises(ValueError, match="phi"):
+        jc.relax(lat, u, phi[:-1], 1.0, prm)
