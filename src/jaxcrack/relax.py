@@ -2,12 +2,16 @@
 
 Solvers behind one interface (:func:`relax`), all running under ``jax.jit`` and ``jax.vmap``:
 
-- ``"lbfgs"`` (and ``"auto"``, the default): L-BFGS with a line search that uses directional
-  derivatives only (strong-Wolfe curvature test ``|phi'(a)| <= c2 |phi'(0)|``, bracketing by
-  the sign of ``phi'`` with safeguarded secant steps). DESIGN.md section 3 shows that
-  function-value line searches stall near ``max|grad| ~ 1e-7`` because ``J~`` changes below its
-  rounding there; derivatives keep their precision, so this solver converges to ``1e-10`` and
-  below.
+- ``"plbfgs"`` (and ``"auto"``, the default): L-BFGS whose initial inverse Hessian is the
+  exact inverse of the all-wet uniaxial-state Hessian at the current ``p``
+  (:mod:`jaxcrack.precond`: FFT in y, block-tridiagonal solve in x, ``O(N log N)``).
+- ``"plbfgs-strip"``: the same with the operator homogenised over each strip from the per-cell
+  Hessians of the warm start, so it follows a growing dry region (costlier to build).
+- ``"lbfgs"``: unpreconditioned L-BFGS. All three use a line search on directional derivatives
+  only (strong-Wolfe curvature test ``|phi'(a)| <= c2 |phi'(0)|``, bracketing by the sign of
+  ``phi'`` with safeguarded secant steps). DESIGN.md section 3 shows that function-value line
+  searches stall near ``max|grad| ~ 1e-7`` because ``J~`` changes below its rounding there;
+  derivatives keep their precision, so these solvers converge to ``1e-12``.
 - ``"jaxopt-lbfgs"`` and ``"jaxopt-ncg"``: jaxopt's LBFGS and NonlinearCG (jaxopt is archived;
   it is imported lazily). Their stopping test is on the l2 norm of the gradient, which is stricter
   than ours.
@@ -29,6 +33,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from . import precond
 from ._checks import require_x64
 from .energy import free_to_full, full_to_free, mechanical_energy
 from .lattice import TriangularLattice
@@ -44,7 +49,15 @@ __all__ = [
     "lbfgs_minimize",
 ]
 
-SOLVERS = ("auto", "lbfgs", "jaxopt-lbfgs", "jaxopt-ncg", "optax-lbfgs")
+SOLVERS = (
+    "auto",
+    "plbfgs",
+    "plbfgs-strip",
+    "lbfgs",
+    "jaxopt-lbfgs",
+    "jaxopt-ncg",
+    "optax-lbfgs",
+)
 DEFAULT_GTOL = 1e-9
 DEFAULT_MAXITER = 20000
 _MEMORY = 10
@@ -162,7 +175,7 @@ class _LBFGSState(NamedTuple):
     stalled: jax.Array
 
 
-def _two_loop(g, S, Y, rho, count, m):
+def _two_loop(g, S, Y, rho, count, m, hinv=None):
     newest = (count - 1) % m
     order = (newest - jnp.arange(m)) % m  # newest to oldest
 
@@ -171,10 +184,13 @@ def _two_loop(g, S, Y, rho, count, m):
         return q - a * Y[i], a
 
     q, alphas = lax.scan(first, g, order)
-    sy = jnp.vdot(S[newest], Y[newest])
-    yy = jnp.vdot(Y[newest], Y[newest])
-    scale = jnp.where((count > 0) & (yy > 0), sy / jnp.where(yy > 0, yy, 1.0), 1.0)
-    r = scale * q
+    if hinv is None:
+        sy = jnp.vdot(S[newest], Y[newest])
+        yy = jnp.vdot(Y[newest], Y[newest])
+        scale = jnp.where((count > 0) & (yy > 0), sy / jnp.where(yy > 0, yy, 1.0), 1.0)
+        r = scale * q
+    else:
+        r = hinv(q)
 
     def second(r, ia):
         i, a = ia
@@ -185,7 +201,9 @@ def _two_loop(g, S, Y, rho, count, m):
     return -r
 
 
-def lbfgs_minimize(grad_fn, x0, gtol, maxiter, memory: int = _MEMORY, first_step: float = 1e-3):
+def lbfgs_minimize(
+    grad_fn, x0, gtol, maxiter, memory: int = _MEMORY, first_step: float = 1e-3, hinv=None
+):
     """Minimise a function given only its gradient ``grad_fn`` (pure, jit/vmap-safe).
 
     Args:
@@ -194,7 +212,12 @@ def lbfgs_minimize(grad_fn, x0, gtol, maxiter, memory: int = _MEMORY, first_step
       gtol: stop when ``max|g| <= gtol``.
       maxiter: cap on outer iterations.
       memory: number of stored curvature pairs.
-      first_step: length (max-norm) of the first, steepest-descent trial step.
+      first_step: length (max-norm) of the first, steepest-descent trial step (without
+        ``hinv``).
+      hinv: optional preconditioner ``q -> H0^{-1} q``, a symmetric positive definite
+        approximation of the inverse Hessian. It replaces the scaled identity of the two-loop
+        recursion and gives the first step ``-H0^{-1} g`` (a Newton step for the reference
+        operator).
     Returns:
       ``(x, RelaxInfo)``.
     """
@@ -217,10 +240,13 @@ def lbfgs_minimize(grad_fn, x0, gtol, maxiter, memory: int = _MEMORY, first_step
         return (gn > gtol) & jnp.isfinite(gn) & (s.it < maxiter) & ~s.stalled
 
     def body(s):
-        d = _two_loop(s.g, s.S, s.Y, s.rho, s.count, memory)
+        d = _two_loop(s.g, s.S, s.Y, s.rho, s.count, memory, hinv)
         dphi0 = jnp.vdot(s.g, d)
         gn = _inf_norm(s.g)
-        sd = -s.g * (first_step / jnp.where(gn > 0, gn, 1.0))
+        if hinv is None:
+            sd = -s.g * (first_step / jnp.where(gn > 0, gn, 1.0))
+        else:
+            sd = -hinv(s.g)
         fresh = (s.count == 0) | ~(dphi0 < 0) | ~jnp.isfinite(dphi0)
         d = jnp.where(fresh, sd, d)
         dphi0 = jnp.where(fresh, jnp.vdot(s.g, sd), dphi0)
@@ -335,8 +361,19 @@ def relax_free(lattice, x0, phi, p, params, solver="auto", gtol=DEFAULT_GTOL, ma
         return mechanical_energy(lattice, free_to_full(lattice, x), phi, p, params)
 
     grad_fn = jax.grad(fun)
-    if solver in ("auto", "lbfgs"):
+    if solver == "lbfgs":
         return lbfgs_minimize(grad_fn, x0, gtol, maxiter)
+    if solver in ("auto", "plbfgs", "plbfgs-strip"):
+        if solver == "plbfgs-strip":
+            floor = precond.uniform_gradient_hessian(lattice, p, params)
+            Hc = precond.cell_gradient_hessians(lattice, free_to_full(lattice, x0), params)
+            H = precond.strip_average(lattice, Hc, floor)
+        else:
+            H = precond.uniform_gradient_hessian(lattice, p, params)
+        factor = precond.factorize(lattice, H)
+        return lbfgs_minimize(
+            grad_fn, x0, gtol, maxiter, hinv=lambda q: precond.apply_inverse(lattice, factor, q)
+        )
     if solver in ("jaxopt-lbfgs", "jaxopt-ncg"):
         return _jaxopt_minimize(solver, fun, grad_fn, x0, gtol, maxiter)
     if solver == "optax-lbfgs":

@@ -1,0 +1,71 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxcrack as jc
+from jaxcrack import analytic, precond
+from jaxcrack.energy import free_to_full, mechanical_energy
+
+
+def _hvp(lat, prm, x0, phi, p):
+    def f(x):
+        return mechanical_energy(lat, free_to_full(lat, x), phi, p, prm)
+
+    return lambda v: jax.jvp(jax.grad(f), (x0,), (v,))[1]
+
+
+@pytest.mark.parametrize("nx,ny", [(6, 6), (7, 5), (5, 8), (3, 4)])
+@pytest.mark.parametrize("nu", [2.0, 1.5])
+def test_symbol_is_exact_uniform_hessian_and_inverse_inverts(nx, ny, nu):
+    lat = jc.TriangularLattice(nx, ny)
+    K, G, p = 1e4, 1e3, 1.0
+    prm = jc.Params(K, G, 1e-3, nu=nu)
+    x0 = analytic.uniaxial_displacement(lat, p, K, G, nu)[: lat.num_free_vertices].reshape(-1)
+    hvp = _hvp(lat, prm, x0, jnp.zeros(lat.num_cells), p)
+    H = precond.uniform_gradient_hessian(lat, p, prm)
+    v = jax.random.normal(jax.random.key(0), x0.shape)
+    hv = hvp(v)
+    assert np.max(np.abs(precond.apply_operator(lat, H, v) - hv)) < 1e-12 * np.max(np.abs(hv))
+    fac = precond.factorize(lat, H, ridge=0.0)
+    assert np.max(np.abs(precond.apply_inverse(lat, fac, hv) - v)) < 1e-10
+
+
+def test_strip_average_of_uniform_cells_is_uniform_operator():
+    lat = jc.TriangularLattice(5, 6)
+    prm = jc.Params(1e4, 1e3, 1e-3)
+    u = analytic.uniaxial_displacement(lat, 1.0, 1e4, 1e3)
+    Hc = precond.cell_gradient_hessians(lat, u, prm)
+    Hu = precond.uniform_gradient_hessian(lat, 1.0, prm)
+    Hs = precond.strip_average(lat, Hc, 0.0 * Hu)
+    assert np.allclose(Hs, Hu, rtol=1e-12, atol=1e-9)
+
+
+def test_preconditioner_is_positive_definite_in_shear_band_regime():
+    """Per-cell Hessians are indefinite where J~ is not convex; the PSD projection keeps P > 0."""
+    lat = jc.TriangularLattice(5, 5)
+    prm = jc.Params(1e3, 1e3, 1e-3)
+    u = analytic.uniaxial_displacement(lat, 1.0, 1e3, 1e3)
+    u = u + 3e-3 * jax.random.normal(jax.random.key(2), u.shape)
+    Hc = precond.cell_gradient_hessians(lat, u, prm)
+    Hs = precond.strip_average(lat, Hc, precond.uniform_gradient_hessian(lat, 1.0, prm))
+    n = 2 * lat.num_free_vertices
+    P = np.stack([precond.apply_operator(lat, Hs, e) for e in np.eye(n)])
+    assert np.allclose(P, P.T, atol=1e-9 * np.abs(P).max())
+    assert np.linalg.eigvalsh(0.5 * (P + P.T)).min() > 0
+
+
+def test_default_solver_reaches_plain_lbfgs_flip_sequence():
+    """The default (preconditioned) solver reaches the same local minima as plain descent."""
+    for K, G in ((1e4, 1e3), (1e5, 2e4)):
+        lat = jc.TriangularLattice(10, 10)
+        gamma = jc.random_gamma(4, lat, 1e-3)
+        prm = jc.Params(K, G, 1e-3)
+        a = jc.simulate(lat, gamma, prm, max_events=20, progress=False)
+        b = jc.simulate(lat, gamma, prm, max_events=20, solver="lbfgs", progress=False)
+        assert a.solver == "auto" and a.all_converged and b.all_converged
+        assert a.events.cell.tolist() == b.events.cell.tolist()
+        assert a.events.p_index.tolist() == b.events.p_index.tolist()
+        assert np.allclose(a.events.margin, b.events.margin, rtol=0, atol=1e-8)
+        # and it is cheaper
+        assert np.median(a.events.grad_evals) < np.median(b.events.grad_evals)
