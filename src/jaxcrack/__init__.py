@@ -19,6 +19,7 @@ from .invasion import (
     simulate,
     simulate_batch,
 )
+from .io import load_run, save_run
 from .lattice import TriangularLattice
 from .observables import alpha_prime, c_of_L, delta_x, depth_moments
 from .params import Params
@@ -46,6 +47,8 @@ __all__ = [
     "Snapshot",
     "NonConvergenceError",
     "STOP_REASONS",
+    "load_run",
+    "save_run",
     "c_of_L",
     "alpha_prime",
     "delta_x",

@@ -53,6 +53,14 @@ __all__ = [
     "advance",
     "simulate",
     "simulate_batch",
+    "Runner",
+    "ResumePoint",
+    "NewEvent",
+    "COLUMNS",
+    "EVENT_COLUMNS",
+    "OBSERVABLE_COLUMNS",
+    "make_result",
+    "progress_fields",
 ]
 
 STOP_REASONS = (
@@ -64,6 +72,9 @@ STOP_REASONS = (
     "all_dry",
     "nonfinite",
     "nonconverged",
+    # Host side only (jaxcrack.io): stopped by the user / ended by an error.
+    "interrupted",
+    "failed",
 )
 _R = {name: k for k, name in enumerate(STOP_REASONS)}
 DEFAULT_P_MAX_DGAMMAS = 20.0
@@ -469,6 +480,340 @@ def _start_index(lattice, gamma_b, params, start):
     return max(n0 - 1, 0)
 
 
+# Per-event columns kept by the driver: the event table (Events, less ``p`` which is
+# ``p_index * dp``) and the observables after each flip. Names are StepRecord fields.
+EVENT_COLUMNS = (
+    ("p_index", np.int64),
+    ("cell", np.int64),
+    ("dry", np.int8),
+    ("margin", np.float64),
+    ("iterations", np.int64),
+    ("grad_evals", np.int64),
+    ("grad_norm", np.float64),
+    ("converged", np.bool_),
+    ("p_steps", np.int64),
+    ("p_step_grad_evals", np.int64),
+    ("p_steps_converged", np.bool_),
+)
+OBSERVABLE_COLUMNS = (
+    ("dry_fraction", np.float64),
+    ("X_max", np.float64),
+    ("X_0", np.float64),
+    ("X_1", np.float64),
+)
+COLUMNS = EVENT_COLUMNS + OBSERVABLE_COLUMNS
+
+
+class ResumePoint(NamedTuple):
+    """Everything a single-lane :class:`Runner` needs to continue a run after ``n`` events.
+
+    state: :class:`InvasionState` of NumPy values (one lane) after ``n = state.n_events`` flips;
+    columns: ``{name: (n,) array}`` for every name in :data:`COLUMNS`; snapshots: the
+    :class:`Snapshot` list kept so far (events ``<= n``); onset_index: the grid index the run
+    started from (checked against the one recomputed from params and gamma); stop_override:
+    ``None`` or a host-side stop reason (``"nonconverged"``).
+    """
+
+    state: InvasionState
+    columns: dict
+    snapshots: list
+    onset_index: int
+    stop_override: str | None = None
+
+
+class NewEvent(NamedTuple):
+    """One flip reported by :meth:`Runner.step`: lane, event index (0-based), the lane's
+    :class:`StepRecord` (NumPy scalars) and the :class:`Snapshot` taken after it, if any."""
+
+    lane: int
+    index: int
+    record: StepRecord
+    snapshot: Snapshot | None
+
+
+def _lane(tree, b):
+    return jax.tree_util.tree_map(lambda x: np.asarray(x)[b], tree)
+
+
+class Runner:
+    """The step-by-step driver behind :func:`simulate` and :func:`simulate_batch`.
+
+    Build it with the same arguments as :func:`simulate` (all inputs are validated here, before
+    anything is compiled), then call :meth:`step` until :attr:`finished`; each call advances
+    every running lane to its next flip (one jitted call) and returns the flips as
+    :class:`NewEvent`. Between two calls the run is at an event boundary: a caller may stop
+    there (a stop flag), write the events, or save :meth:`resume_point` and later continue the
+    run exactly with ``Runner(..., resume=point)``. :meth:`results` gives the
+    :class:`SimulationResult` list at any boundary.
+
+    Resuming is bitwise exact on one machine: the continued run executes the same compiled step
+    on the same float64 inputs as the uninterrupted one.
+    """
+
+    def __init__(
+        self,
+        lattice,
+        gamma,
+        params,
+        *,
+        batched=False,
+        stop_depth=None,
+        stop_dry_fraction=None,
+        max_events=None,
+        p_max=None,
+        solver="auto",
+        gtol=DEFAULT_GTOL,
+        maxiter=None,
+        snapshot_every=None,
+        on_nonconvergence="warn",
+        start="onset",
+        resume: ResumePoint | None = None,
+    ):
+        require_x64()
+        if isinstance(lattice, TriangularLattice):
+            gamma = check_gamma(gamma, lattice, batched=batched)
+        gamma_b = np.asarray(gamma) if batched else np.asarray(gamma)[None]
+        _validate_run(
+            lattice,
+            params,
+            stop_depth,
+            stop_dry_fraction,
+            max_events,
+            p_max,
+            snapshot_every,
+            on_nonconvergence,
+            start,
+        )
+        check_solver_options(solver, gtol, maxiter)
+        if resume is not None and batched:
+            raise ValueError("resume is supported for single-lane runs only (batched=False)")
+        self.lattice = lattice
+        self.params = params
+        self.gamma_b = gamma_b
+        self.batched = bool(batched)
+        self.B = gamma_b.shape[0]
+        self.cfg = _Config(solver, float(gtol), maxiter)
+        self.snapshot_every = snapshot_every
+        self.on_nonconvergence = on_nonconvergence
+        self.onset_index = _start_index(lattice, gamma_b, params, start)
+        self.dp = dp = float(params.dp)
+        if p_max is None:
+            p_onset = float(
+                analytic.onset_pressure(
+                    float(params.K),
+                    float(params.G),
+                    nu=params.nu,
+                    gamma_min=float(np.min(gamma_b[:, lattice.top_cells])),
+                )
+            )
+            p_max = p_onset + DEFAULT_P_MAX_DGAMMAS * float(params.dgamma)
+        self.p_max = float(p_max)
+        self.p_max_index = int(np.floor(p_max / dp + 1e-9))
+        if self.p_max_index < self.onset_index:
+            raise ValueError(
+                f"p_max = {p_max:g} lies below the onset of invasion "
+                f"(p = {self.onset_index * dp:g}); nothing would happen"
+            )
+        self.stops = _Stops(
+            stop_depth=jnp.asarray(np.inf if stop_depth is None else float(stop_depth)),
+            stop_dry_fraction=jnp.asarray(
+                np.inf if stop_dry_fraction is None else float(stop_dry_fraction)
+            ),
+            p_max_index=jnp.asarray(self.p_max_index, dtype=jnp.int64),
+            max_events=jnp.asarray(
+                np.iinfo(np.int64).max if max_events is None else int(max_events), dtype=jnp.int64
+            ),
+        )
+        gamma_j = jnp.asarray(gamma_b)
+        self._gamma_in = gamma_j if self.batched else gamma_j[0]
+        self._step = _compiled_advance(lattice, self.cfg, self.batched)
+        self.columns = [{name: [] for name, _ in COLUMNS} for _ in range(self.B)]
+        self.snapshots = [[] for _ in range(self.B)]
+        self.stop_override = [None] * self.B
+        self.last_record = None
+        if resume is None:
+            n0 = self.onset_index
+            states = [
+                initial_state(lattice, gamma_j[b], params, n0, start=start) for b in range(self.B)
+            ]
+            state = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
+            # Polish the analytic start (it is exact when b |U_a| > 1, else this does the work).
+            relax_fn = _compiled_relax(lattice, self.cfg, True)
+            u0, _ = relax_fn(state.u, state.phi, n0 * dp, params)
+            state = state._replace(u=u0)
+            if not self.batched:
+                state = jax.tree_util.tree_map(lambda x: x[0], state)
+            self.state = state
+        else:
+            self._load(resume)
+        self._done = np.atleast_1d(np.asarray(jax.device_get(self.state.done))).copy()
+
+    def _load(self, point: ResumePoint):
+        if int(point.onset_index) != self.onset_index:
+            raise ValueError(
+                f"resume point starts at grid index {int(point.onset_index)} but these "
+                f"parameters and gamma start at {self.onset_index}: not the same run"
+            )
+        st = point.state
+        n = int(st.n_events)
+        u = np.asarray(st.u, dtype=np.float64)
+        phi = np.asarray(st.phi, dtype=np.float64)
+        if u.shape != (self.lattice.num_vertices, 2) or phi.shape != (self.lattice.num_cells,):
+            raise ValueError(
+                f"resume state has u {u.shape}, phi {phi.shape}; this lattice needs "
+                f"u ({self.lattice.num_vertices}, 2), phi ({self.lattice.num_cells},)"
+            )
+        for name, dtype in COLUMNS:
+            col = np.asarray(point.columns[name], dtype=dtype)
+            if col.shape != (n,):
+                raise ValueError(f"resume column {name!r} has shape {col.shape}, expected ({n},)")
+            self.columns[0][name] = list(col)
+        # Same constructors (dtypes, weak types) as initial_state, so nothing retraces.
+        self.state = InvasionState(
+            u=jnp.asarray(u),
+            phi=jnp.asarray(phi),
+            p_index=jnp.asarray(int(st.p_index), dtype=jnp.int64),
+            n_events=jnp.array(n, dtype=jnp.int64),
+            done=jnp.array(bool(st.done)),
+            reason=jnp.array(int(st.reason)),
+        )
+        self.snapshots[0] = [s for s in point.snapshots if s.event <= n]
+        self.stop_override[0] = point.stop_override or None
+
+    # ------------------------------------------------------------------ stepping
+
+    @property
+    def finished(self) -> bool:
+        """Every lane has stopped (on its own condition or a host-side override)."""
+        return all(bool(self._done[b]) or self.stop_override[b] is not None for b in range(self.B))
+
+    def n_events(self, lane: int = 0) -> int:
+        return len(self.columns[lane]["cell"])
+
+    def step(self) -> list[NewEvent]:
+        """Advance every running lane to its next flip; returns the flips made.
+
+        Raises :class:`FloatingPointError` on non-finite displacements and
+        :class:`NonConvergenceError` (with ``on_nonconvergence="raise"``); the runner then
+        still holds the state before this step.
+        """
+        if self.finished:
+            return []
+        new_state, rec = self._step(self.state, self._gamma_in, self.params, self.stops)
+        rec = jax.device_get(rec)
+        if not self.batched:
+            rec = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], rec)
+        lanes = [b for b in range(self.B) if self.stop_override[b] is None]
+        for b in lanes:
+            r = _lane(rec, b)
+            k = self.n_events(b)
+            if not r.finite:
+                raise FloatingPointError(
+                    f"lane {b}: non-finite displacements in the relaxation at event {k} "
+                    f"(p = {float(r.p):.9g}, cell {int(r.cell)}); the run is stopped"
+                )
+            if r.flipped and self.on_nonconvergence == "raise" and not _converged(r):
+                raise NonConvergenceError(self._nonconv_msg(b, k, r))
+        self.state = new_state
+        self.last_record = rec
+        out = []
+        for b in lanes:
+            r = _lane(rec, b)
+            if not r.flipped:
+                continue
+            cols = self.columns[b]
+            for name, _ in COLUMNS:
+                cols[name].append(getattr(r, name))
+            k = self.n_events(b)
+            if not _converged(r):
+                warnings.warn(self._nonconv_msg(b, k - 1, r), RuntimeWarning, stacklevel=2)
+                if self.on_nonconvergence == "stop":
+                    self.stop_override[b] = "nonconverged"
+            snap = None
+            if self.snapshot_every is not None and k % self.snapshot_every == 0:
+                snap = self.snapshot(b)
+                self.snapshots[b].append(snap)
+            out.append(NewEvent(b, k - 1, r, snap))
+        self._done = np.atleast_1d(np.asarray(rec.done)).copy()
+        return out
+
+    def _nonconv_msg(self, b, k, r):
+        return (
+            f"lane {b}: relaxation did not converge at event {k} "
+            f"(p = {float(r.p):.9g}, cell {int(r.cell)}, max|grad| = "
+            f"{float(r.grad_norm):.3g} > gtol = {self.cfg.gtol:g})"
+        )
+
+    # ------------------------------------------------------------------ state out
+
+    def lane_state(self, lane: int = 0) -> InvasionState:
+        """The lane's current :class:`InvasionState` as NumPy values."""
+        st = jax.device_get(self.state)
+        if self.batched:
+            return _lane(st, lane)
+        return jax.tree_util.tree_map(np.asarray, st)
+
+    def snapshot(self, lane: int = 0) -> Snapshot:
+        """The lane's current state as a :class:`Snapshot`."""
+        st = self.lane_state(lane)
+        k = self.n_events(lane)
+        return Snapshot(k, float(st.p_index) * self.dp, int(st.p_index), st.u, st.phi)
+
+    def stop_reason(self, lane: int = 0) -> str:
+        """``"running"`` while the lane goes on, else why it stopped."""
+        if self.stop_override[lane] is not None:
+            return self.stop_override[lane]
+        return STOP_REASONS[int(self.lane_state(lane).reason)]
+
+    def resume_point(self, lane: int = 0) -> ResumePoint:
+        """Everything needed to continue this lane later (see :class:`ResumePoint`)."""
+        cols = {name: np.asarray(self.columns[lane][name], dtype=dtype) for name, dtype in COLUMNS}
+        return ResumePoint(
+            state=self.lane_state(lane),
+            columns=cols,
+            snapshots=list(self.snapshots[lane]),
+            onset_index=self.onset_index,
+            stop_override=self.stop_override[lane],
+        )
+
+    def results(self, *, interrupted: bool = False) -> list[SimulationResult]:
+        """One :class:`SimulationResult` per lane for the state reached so far.
+
+        The final state is always the last snapshot. A lane still running gets the stop reason
+        ``"interrupted"`` when ``interrupted`` and ``"running"`` otherwise.
+        """
+        out = []
+        for b in range(self.B):
+            st = self.lane_state(b)
+            reason = self.stop_reason(b)
+            if reason == "running" and interrupted:
+                reason = "interrupted"
+            snaps = list(self.snapshots[b])
+            final = self.snapshot(b)
+            if not snaps or snaps[-1].event != final.event:
+                snaps.append(final)
+            out.append(
+                make_result(
+                    self.lattice,
+                    self.params,
+                    self.gamma_b[b],
+                    self.columns[b],
+                    st,
+                    reason,
+                    snaps,
+                    self.onset_index,
+                    self.cfg.solver,
+                    self.cfg.gtol,
+                    _versions(),
+                )
+            )
+        return out
+
+
+def _converged(r) -> bool:
+    return bool(r.converged and r.p_steps_converged)
+
+
 def _run(
     lattice,
     gamma_b,
@@ -487,66 +832,22 @@ def _run(
     progress,
     start,
 ):
-    require_x64()
-    _validate_run(
+    runner = Runner(
         lattice,
+        gamma_b if batched else gamma_b[0],
         params,
-        stop_depth,
-        stop_dry_fraction,
-        max_events,
-        p_max,
-        snapshot_every,
-        on_nonconvergence,
-        start,
+        batched=batched,
+        stop_depth=stop_depth,
+        stop_dry_fraction=stop_dry_fraction,
+        max_events=max_events,
+        p_max=p_max,
+        solver=solver,
+        gtol=gtol,
+        maxiter=maxiter,
+        snapshot_every=snapshot_every,
+        on_nonconvergence=on_nonconvergence,
+        start=start,
     )
-    check_solver_options(solver, gtol, maxiter)
-    cfg = _Config(solver, float(gtol), maxiter)
-    B = gamma_b.shape[0]
-    n_start = _start_index(lattice, gamma_b, params, start)
-    dp = float(params.dp)
-    if p_max is None:
-        p_onset = float(
-            analytic.onset_pressure(
-                float(params.K),
-                float(params.G),
-                nu=params.nu,
-                gamma_min=float(np.min(gamma_b[:, lattice.top_cells])),
-            )
-        )
-        p_max = p_onset + DEFAULT_P_MAX_DGAMMAS * float(params.dgamma)
-    p_max_index = int(np.floor(p_max / dp + 1e-9))
-    if p_max_index < n_start:
-        raise ValueError(
-            f"p_max = {p_max:g} lies below the onset of invasion "
-            f"(p = {n_start * dp:g}); nothing would happen"
-        )
-    stops = _Stops(
-        stop_depth=jnp.asarray(np.inf if stop_depth is None else float(stop_depth)),
-        stop_dry_fraction=jnp.asarray(
-            np.inf if stop_dry_fraction is None else float(stop_dry_fraction)
-        ),
-        p_max_index=jnp.asarray(p_max_index, dtype=jnp.int64),
-        max_events=jnp.asarray(
-            np.iinfo(np.int64).max if max_events is None else int(max_events), dtype=jnp.int64
-        ),
-    )
-    gamma_j = jnp.asarray(gamma_b)
-    states = [initial_state(lattice, gamma_j[b], params, n_start, start=start) for b in range(B)]
-    state = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
-    # Polish the analytic start (it is exact when b |U_a| > 1, else this does the work).
-    relax_fn = _compiled_relax(lattice, cfg, True)
-    u0, _ = relax_fn(state.u, state.phi, n_start * dp, params)
-    state = state._replace(u=u0)
-    if not batched:
-        state = jax.tree_util.tree_map(lambda x: x[0], state)
-        gamma_in = gamma_j[0]
-    else:
-        gamma_in = gamma_j
-    step = _compiled_advance(lattice, cfg, batched)
-
-    records = [[] for _ in range(B)]
-    snaps = [[] for _ in range(B)]
-    stop_override = [None] * B
     show = sys.stderr.isatty() if progress is None else bool(progress)
     bar = None
     if show:
@@ -554,87 +855,41 @@ def _run(
 
         bar = tqdm(total=max_events, unit="event", desc="jaxcrack", dynamic_ncols=True)
     try:
-        while True:
-            state, rec = step(state, gamma_in, params, stops)
-            rec = jax.device_get(rec)
-            if not batched:
-                rec = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], rec)
-            for b in range(B):
-                if stop_override[b] is not None:
-                    continue
-                r = jax.tree_util.tree_map(lambda x, b=b: x[b], rec)
-                if not r.finite:
-                    k = len(records[b])
-                    raise FloatingPointError(
-                        f"lane {b}: non-finite displacements in the relaxation at event {k} "
-                        f"(p = {float(r.p):.9g}, cell {int(r.cell)}); the run is stopped"
-                    )
-                if r.flipped:
-                    records[b].append(r)
-                    k = len(records[b])
-                    if not (r.converged and r.p_steps_converged):
-                        msg = (
-                            f"lane {b}: relaxation did not converge at event {k - 1} "
-                            f"(p = {float(r.p):.9g}, cell {int(r.cell)}, max|grad| = "
-                            f"{float(r.grad_norm):.3g} > gtol = {gtol:g})"
-                        )
-                        if on_nonconvergence == "raise":
-                            raise NonConvergenceError(msg)
-                        warnings.warn(msg, RuntimeWarning, stacklevel=3)
-                        if on_nonconvergence == "stop":
-                            stop_override[b] = "nonconverged"
-                    if snapshot_every is not None and k % snapshot_every == 0:
-                        snaps[b].append(_snapshot(state, b, batched, k, dp))
+        while not runner.finished:
+            runner.step()
             if bar is not None:
-                r0 = jax.tree_util.tree_map(lambda x: x[0], rec)
+                rec = runner.last_record
+                r0 = _lane(rec, 0)
                 bar.update(int(np.sum(rec.flipped[:1])))
-                bar.set_postfix(
-                    p=f"{float(r0.p):.6f}",
-                    dp=f"{(float(r0.p) - 1) / float(params.dgamma):.3f}",
-                    dry=f"{float(r0.dry_fraction):.4f}",
-                    Xmax=f"{float(r0.X_max):.3f}",
-                    it=int(r0.iterations),
-                    refresh=False,
-                )
-            done = np.atleast_1d(np.asarray(rec.done))
-            if all(bool(done[b]) or stop_override[b] is not None for b in range(B)):
-                break
-            if stop_override[0] is not None and not batched:
-                break
+                bar.set_postfix(**progress_fields(r0, params), refresh=False)
     finally:
         if bar is not None:
             bar.close()
-
-    state = jax.device_get(state)
-    results = []
-    for b in range(B):
-        st = jax.tree_util.tree_map(
-            lambda x, b=b: np.asarray(x)[b] if batched else np.asarray(x), state
-        )
-        reason = stop_override[b] or STOP_REASONS[int(st.reason)]
-        evs = records[b]
-        final_snap = Snapshot(
-            len(evs), float(st.p_index) * dp, int(st.p_index), np.asarray(st.u), np.asarray(st.phi)
-        )
-        if not snaps[b] or snaps[b][-1].event != final_snap.event:
-            snaps[b].append(final_snap)
-        results.append(
-            _make_result(lattice, params, gamma_b[b], evs, st, reason, snaps[b], n_start, cfg, dp)
-        )
-    return results
+    return runner.results()
 
 
-def _snapshot(state, b, batched, k, dp):
-    st = jax.device_get(state)
-    pick = (lambda x: np.asarray(x)[b]) if batched else np.asarray
-    return Snapshot(
-        k, float(pick(st.p_index)) * dp, int(pick(st.p_index)), pick(st.u), pick(st.phi)
+def progress_fields(r, params) -> dict:
+    """The progress-bar fields of one lane's :class:`StepRecord`: p, (p-1)/dgamma, dry
+    fraction, X_max and the solver iterations of the last relaxation."""
+    return dict(
+        p=f"{float(r.p):.6f}",
+        red=f"{(float(r.p) - 1) / float(params.dgamma):.3f}",
+        dry=f"{float(r.dry_fraction):.4f}",
+        Xmax=f"{float(r.X_max):.3f}",
+        it=int(r.iterations),
     )
 
 
-def _make_result(lattice, params, gamma, evs, st, reason, snaps, n_start, cfg, dp):
+def make_result(
+    lattice, params, gamma, columns, st, reason, snaps, onset_index, solver, gtol, versions
+):
+    """A :class:`SimulationResult` from the driver's per-event ``columns`` (see
+    :data:`COLUMNS`) and a final state ``st``. Used by the driver and by
+    :func:`jaxcrack.load_run`."""
+    dp = float(params.dp)
+
     def col(name, dtype):
-        return np.asarray([getattr(r, name) for r in evs], dtype=dtype)
+        return np.asarray(columns[name], dtype=dtype)
 
     events = Events(
         p=col("p_index", np.int64) * dp,
@@ -668,10 +923,10 @@ def _make_result(lattice, params, gamma, evs, st, reason, snaps, n_start, cfg, d
         p_index=int(st.p_index),
         stop_reason=reason,
         snapshots=snaps,
-        onset_index=n_start,
-        solver=cfg.solver,
-        gtol=cfg.gtol,
-        versions=_versions(),
+        onset_index=int(onset_index),
+        solver=solver,
+        gtol=float(gtol),
+        versions=dict(versions),
     )
 
 

@@ -5,6 +5,10 @@
 - :func:`plot_drying_curves`: dry fraction and ``X_max`` against ``(p-1)/dgamma`` (Fig. 2).
 - :func:`plot_delta_x`: ``Delta X`` against ``X_0`` on log-log axes with the fitted ``alpha'``
   (Figs. 6 and 7).
+- :func:`plot_snapshot_series`: up to ``n`` snapshots of a run side by side.
+- :func:`save_snapshot_frames`, :func:`save_snapshot_movie`: every snapshot of a run as a
+  numbered PNG frame sequence, and as an animated GIF (Pillow, which matplotlib already needs).
+- :func:`save_run_figures`: all of the above for one result (``jaxcrack plot`` and ``demo``).
 - :func:`save_figure`: write a figure as PNG and PDF.
 
 Only the object-oriented matplotlib API is used (:class:`matplotlib.figure.Figure`); importing this
@@ -31,6 +35,11 @@ __all__ = [
     "plot_snapshot",
     "plot_drying_curves",
     "plot_delta_x",
+    "plot_snapshot_series",
+    "save_snapshot_frames",
+    "save_snapshot_movie",
+    "save_run_figures",
+    "onset_reduced_pressure",
     "save_figure",
 ]
 
@@ -230,7 +239,18 @@ def plot_snapshot(
     return fig
 
 
-def plot_drying_curves(result, ax=None):
+def onset_reduced_pressure(result) -> float:
+    """``(p_c - 1)/dgamma`` of the analytic onset pressure ``p_c`` of the run's surface
+    (eq. air invasion condition with the smallest surface ``gamma``)."""
+    from . import analytic
+
+    prm = result.params
+    gmin = float(np.min(np.asarray(result.gamma)[result.lattice.top_cells]))
+    pc = float(analytic.onset_pressure(float(prm.K), float(prm.G), nu=prm.nu, gamma_min=gmin))
+    return float(_reduced_pressure(pc, prm.dgamma))
+
+
+def plot_drying_curves(result, ax=None, *, mark_onset: bool = True):
     """Dry fraction and ``X_max`` against ``(p-1)/dgamma`` (the graph of the paper's Fig. 2).
 
     Both are dimensionless in ``[0, 1]`` and share the vertical axis. Each event is one point
@@ -239,6 +259,8 @@ def plot_drying_curves(result, ax=None):
     Args:
       result: :class:`~jaxcrack.SimulationResult`.
       ax: axes to draw into; a new figure when ``None``.
+      mark_onset: draw the analytic onset pressure of the run's surface
+        (:func:`onset_reduced_pressure`) as a dashed vertical line.
 
     Returns:
       The matplotlib figure drawn into.
@@ -259,6 +281,11 @@ def plot_drying_curves(result, ax=None):
         ax.legend(loc="best")
     else:
         ax.text(0.5, 0.5, "no events", transform=ax.transAxes, ha="center", va="center")
+    if mark_onset:
+        x_c = onset_reduced_pressure(result)
+        ax.axvline(x_c, color="tab:blue", ls="--", lw=1, label=r"analytic onset $p_c$")
+        if x.size:
+            ax.legend(loc="best")
     ax.set_xlabel(r"$(\tilde p - 1)/\Delta\gamma$")
     ax.set_ylabel(r"$\bar\phi$,  $X_{max}$")
     ax.set_ylim(bottom=0.0)
@@ -365,6 +392,121 @@ def plot_delta_x(results_or_result, ax=None, x0_max: float = 1.0):
         fontsize=9,
     )
     return fig
+
+
+def plot_snapshot_series(result, n: int = 4, *, scale: float = 5.0):
+    """Up to ``n`` snapshots of ``result`` side by side, evenly picked along the run (the last
+    panel is the final state); one shared colorbar. Returns the figure."""
+    from matplotlib.figure import Figure
+
+    snaps = result.snapshots
+    if not snaps:
+        raise ValueError("the result has no snapshots")
+    pick = np.unique(np.linspace(0, len(snaps) - 1, min(n, len(snaps))).round().astype(int))
+    lat = result.lattice
+    k = len(pick)
+    aspect = (lat.H + 1.0) / (lat.ny + 0.5)
+    fig = Figure(figsize=(3.2 * k + 1.0, 3.2 * aspect + 0.8), layout="constrained")
+    axes = fig.subplots(1, k, squeeze=False)[0]
+    for j, (ax, i) in enumerate(zip(axes, pick, strict=True)):
+        s = snaps[i]
+        plot_snapshot(lat, s.u, s.phi, s.p, result.params, ax=ax, scale=scale, colorbar=j == k - 1)
+        ax.set_title(f"after event {s.event}", fontsize=9)
+        if j:
+            ax.set_ylabel("")
+    return fig
+
+
+def _common_limits(result, scale):
+    lo = np.full(2, np.inf)
+    hi = np.full(2, -np.inf)
+    for s in result.snapshots:
+        pts = cell_polygons(result.lattice, s.u, scale).reshape(-1, 2)
+        lo, hi = np.minimum(lo, pts.min(axis=0)), np.maximum(hi, pts.max(axis=0))
+    return lo - 0.3, hi + 0.3
+
+
+def _frame_figures(result, scale, dpi):
+    """Yield one rendered snapshot figure per snapshot, all with the same size and limits."""
+    lo, hi = _common_limits(result, scale)
+    for s in result.snapshots:
+        fig = plot_snapshot(result.lattice, s.u, s.phi, s.p, result.params, scale=scale)
+        ax = fig.axes[0]
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(hi[1], lo[1])
+        ax.set_title(f"after event {s.event} of {result.n_events}", fontsize=9)
+        yield s, fig
+
+
+def save_snapshot_frames(result, folder, *, scale: float = 5.0, dpi: int = 120) -> list[Path]:
+    """Every snapshot of ``result`` as ``folder/frame-0000.png``, ``frame-0001.png``, ... (same
+    size and axes limits, so any tool can make a movie of them). Returns the paths."""
+    folder = Path(os.fspath(folder))
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i, (_, fig) in enumerate(_frame_figures(result, scale, dpi)):
+        path = folder / f"frame-{i:04d}.png"
+        fig.savefig(path, format="png", dpi=dpi)
+        paths.append(path)
+    return paths
+
+
+def save_snapshot_movie(
+    result, path, *, fps: float = 3.0, scale: float = 5.0, dpi: int = 100
+) -> Path:
+    """The snapshots of ``result`` as an animated GIF at ``path`` (looping, ``fps`` frames per
+    second, the last frame held three times as long). Returns the path."""
+    import io as _io
+
+    from PIL import Image
+
+    path = Path(os.fspath(path))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    frames = []
+    for _, fig in _frame_figures(result, scale, dpi):
+        buf = _io.BytesIO()
+        fig.savefig(buf, format="png", dpi=dpi)
+        buf.seek(0)
+        frames.append(Image.open(buf).convert("RGB"))
+    if not frames:
+        raise ValueError("the result has no snapshots")
+    ms = int(round(1000.0 / fps))
+    durations = [ms] * (len(frames) - 1) + [3 * ms]
+    frames[0].save(
+        path, format="GIF", save_all=True, append_images=frames[1:], duration=durations, loop=0
+    )
+    return path
+
+
+def save_run_figures(
+    result,
+    folder,
+    *,
+    formats=("png", "pdf"),
+    scale: float = 5.0,
+    frames: bool = False,
+    movie: bool = False,
+) -> list[Path]:
+    """Write the figures of one run into ``folder``: ``snapshot`` (final state, Fig. 3
+    style), ``snapshots`` (up to four states), ``drying_curves`` (Fig. 2), ``delta_x``
+    (Fig. 6) in each of ``formats``; with ``frames`` also ``frames/frame-NNNN.png``, with
+    ``movie`` also ``snapshots.gif``. Returns the paths written."""
+    folder = Path(os.fspath(folder))
+    written = []
+    final = result.snapshots[-1] if result.snapshots else None
+    if final is not None:
+        fig = plot_snapshot(result.lattice, final.u, final.phi, final.p, result.params, scale=scale)
+        written += save_figure(fig, folder / "snapshot", formats)
+        written += save_figure(
+            plot_snapshot_series(result, scale=scale), folder / "snapshots", formats
+        )
+    written += save_figure(plot_drying_curves(result), folder / "drying_curves", formats)
+    written += save_figure(plot_delta_x(result), folder / "delta_x", formats)
+    if frames and final is not None:
+        written += save_snapshot_frames(result, folder / "frames", scale=scale)
+    if movie and final is not None:
+        written.append(save_snapshot_movie(result, folder / "snapshots.gif", scale=scale))
+    return written
 
 
 def save_figure(fig, path_without_ext, formats=("png", "pdf"), *, dpi: int = 150) -> list[Path]:

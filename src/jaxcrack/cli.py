@@ -1,0 +1,789 @@
+"""The ``jaxcrack`` command line: ``run``, ``resume``, ``plot``, ``info`` and ``demo``.
+
+Exit codes: 0 success; 2 invalid input (the message names the parameter), including a run
+directory that cannot be used as asked; 1 a failed run (the message names the event and the
+reason; the last good state is checkpointed); 130 / 143 a run stopped by SIGINT / SIGTERM at an
+event boundary (checkpoint written; continue it with ``jaxcrack resume DIR``).
+
+JAX is imported only by the commands that need it, so ``--help`` and option errors are fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import math
+import os
+import signal
+import sys
+import time
+import warnings
+from pathlib import Path
+
+__all__ = ["main", "build_parser", "RUN_KEYS", "DEFAULTS", "load_config"]
+
+PROG = "jaxcrack"
+
+# key: (type, default, help). The keys are the --options (with '-' for '_') and the TOML keys.
+RUN_KEYS = {
+    "nx": (int, 24, "vertex rows, the depth direction (>= 3)"),
+    "ny": (int, 24, "vertex columns, the periodic direction (>= 3)"),
+    "K": (float, 1e4, "scaled bulk coefficient K~ (> 0)"),
+    "G": (float, 1e3, "scaled rigidity G~ (>= 0)"),
+    "dgamma": (float, 1e-3, "half-width of the uniform gamma disorder, in (0, 1)"),
+    "nu": (float, 2.0, "exponent of the homogeneous elasticity (> 1)"),
+    "b": (float, 1e4, "smoothing constant of g(x) (> 0)"),
+    "dp": (float, None, "pressure step (> 0); default dgamma/500"),
+    "seed": (int, 0, "seed of the gamma disorder (>= 0)"),
+    "gamma_file": (str, None, "gamma from a .npy/.npz/text file instead of --seed"),
+    "stop_depth": (float, 0.5, "stop once X_max >= this fraction of H, in (0, 1]; 'none' = off"),
+    "stop_dry_fraction": (float, None, "stop once the dry fraction reaches this, in (0, 1]"),
+    "max_events": (int, None, "stop after this many flips (>= 1)"),
+    "p_max": (float, None, "stop when p would exceed this; default p_onset + 20 dgamma"),
+    "solver": (str, "auto", "relaxation solver: auto, lbfgs, jaxopt-lbfgs, jaxopt-ncg, ..."),
+    "gtol": (float, 1e-9, "relaxation tolerance on max |dJ/du| (> 0)"),
+    "maxiter": (int, None, "iteration cap per relaxation (>= 1); default: the solver's"),
+    "snapshot_every": (int, None, "snapshot every this many events; default: ~4 along a crack"),
+    "on_nonconvergence": (str, "warn", "warn, stop or raise when a relaxation does not converge"),
+    "start": (str, "onset", "onset (start just below the analytic onset) or zero (from p = 0)"),
+    "checkpoint_every": (int, 50, "checkpoint every this many events (>= 1)"),
+    "checkpoint_seconds": (float, 60.0, "... or after this many seconds (> 0)"),
+    "keep_checkpoints": (int, 2, "number of newest checkpoints kept (>= 2)"),
+    "out": (str, None, "run directory; default runs/<date>-<time>-<nx>x<ny>"),
+}
+DEFAULTS = {k: v[1] for k, v in RUN_KEYS.items()}
+_OPTIONAL = {k for k, v in RUN_KEYS.items() if v[1] is None} | {"stop_depth"}
+_CHOICES = {
+    "on_nonconvergence": ("warn", "stop", "raise"),
+    "start": ("onset", "zero"),
+}
+_CADENCE = ("checkpoint_every", "checkpoint_seconds", "keep_checkpoints")
+
+
+class UsageError(ValueError):
+    """Invalid input found by the command line itself (exit code 2)."""
+
+
+class _Unset:
+    def __repr__(self):
+        return "none"
+
+
+NONE = _Unset()  # an explicit 'none' on the command line or in the config file
+
+
+def _typed(kind, key):
+    def parse(text):
+        if key in _OPTIONAL and str(text).lower() in ("none", "off"):
+            return NONE
+        try:
+            return kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"invalid {kind.__name__} value {text!r}"
+                + (" (or 'none')" if key in _OPTIONAL else "")
+            ) from None
+
+    parse.__name__ = kind.__name__
+    return parse
+
+
+def _add_run_options(ap, *, keys=None, for_resume=False):
+    g_lat = ap.add_argument_group("lattice and disorder")
+    g_mod = ap.add_argument_group("model parameters (the paper's scaled units)")
+    g_run = ap.add_argument_group("stop conditions, solver and snapshots")
+    g_ck = ap.add_argument_group("checkpoints")
+    groups = {
+        "nx": g_lat,
+        "ny": g_lat,
+        "seed": g_lat,
+        "gamma_file": g_lat,
+        "K": g_mod,
+        "G": g_mod,
+        "dgamma": g_mod,
+        "nu": g_mod,
+        "b": g_mod,
+        "dp": g_mod,
+        **{k: g_ck for k in _CADENCE},
+    }
+    for key in keys or RUN_KEYS:
+        kind, default, text = RUN_KEYS[key]
+        if key == "out":
+            continue
+        grp = groups.get(key, g_run)
+        flag = "--" + key.replace("_", "-")
+        shown = "" if for_resume else f" [default: {default}]"
+        if for_resume:
+            text = "must equal the run's value (checked)"
+        kw = dict(default=None, type=_typed(kind, key), metavar=key.upper(), help=text + shown)
+        if key in _CHOICES:
+            kw["choices"] = _CHOICES[key]
+            kw.pop("metavar")
+        grp.add_argument(flag, **kw)
+
+
+def _add_output_options(ap):
+    ap.add_argument("--quiet", "-q", action="store_true", help="print errors only")
+    ap.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="progress bar on stderr [default: when stderr is a terminal, unless --quiet]",
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog=PROG,
+        description=(
+            "Drying cracks as invasion percolation on a deformable triangular lattice "
+            "(S. Kitsunezaki, PRE 87, 052805 (2013)). Exit codes: 0 ok, 2 invalid input, "
+            "1 failed run, 130/143 interrupted by SIGINT/SIGTERM (checkpoint written)."
+        ),
+    )
+    from . import __version__
+
+    ap.add_argument("--version", action="version", version=f"jaxcrack {__version__}")
+    sub = ap.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    r = sub.add_parser(
+        "run",
+        help="run a simulation into a run directory",
+        description=(
+            "Run one simulation and write its run directory (parameters, gamma, event table, "
+            "snapshots, checkpoints). Every option can also be given in a TOML file "
+            "(--config) under the same name with '_' or '-'; options on the command line "
+            "override the file. 'none' switches an optional stop condition off. SIGINT or "
+            "SIGTERM stops at the next event boundary and writes a checkpoint."
+        ),
+    )
+    r.add_argument("--config", metavar="FILE.toml", help="read options from a TOML file")
+    r.add_argument("--out", "-o", metavar="DIR", default=None, help=RUN_KEYS["out"][2])
+    r.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the run files in an existing run directory",
+    )
+    _add_run_options(r)
+    _add_output_options(r)
+
+    s = sub.add_parser(
+        "resume",
+        help="continue an interrupted run",
+        description=(
+            "Continue the run in DIR from its newest valid checkpoint (a corrupted or truncated "
+            "newest checkpoint is skipped). Anything written after that checkpoint is "
+            "discarded. Model options, if given, must equal the run's; they are checked, not "
+            "changed."
+        ),
+    )
+    s.add_argument("dir", metavar="DIR", help="run directory")
+    s.add_argument("--config", metavar="FILE.toml", help="check the run against a TOML file")
+    _add_run_options(s, keys=[k for k in RUN_KEYS if k not in _CADENCE], for_resume=True)
+    s.add_argument("--checkpoint-every", type=_typed(int, "x"), metavar="N", default=None)
+    s.add_argument("--checkpoint-seconds", type=_typed(float, "x"), metavar="T", default=None)
+    _add_output_options(s)
+
+    p = sub.add_parser(
+        "plot",
+        help="make the figures of a run",
+        description=(
+            "Write the figures of the run in DIR (also an unfinished one): snapshot (Fig. 3 "
+            "style), snapshots, drying_curves (Fig. 2), delta_x (Fig. 6), and optionally a "
+            "frame sequence and an animated GIF of the snapshots."
+        ),
+    )
+    p.add_argument("dir", metavar="DIR", help="run directory")
+    p.add_argument("--out", "-o", metavar="FIGDIR", help="folder for the figures [DIR/figures]")
+    p.add_argument("--formats", default="png,pdf", help="comma-separated formats [png,pdf]")
+    p.add_argument("--scale", type=float, default=5.0, help="displacement magnification [5]")
+    p.add_argument("--frames", action="store_true", help="also frames/frame-NNNN.png")
+    p.add_argument("--movie", action="store_true", help="also snapshots.gif (animated)")
+    p.add_argument("--quiet", "-q", action="store_true", help="print errors only")
+
+    i = sub.add_parser(
+        "info",
+        help="print parameters, versions, progress and last state of a run",
+        description="Print the parameters, versions, status, checkpoints and last state of DIR.",
+    )
+    i.add_argument("dir", metavar="DIR", help="run directory")
+    i.add_argument("--json", action="store_true", help="machine-readable output")
+
+    d = sub.add_parser(
+        "demo",
+        help="run a small crack-like case and write its figures",
+        description=(
+            "Run the demo case (24 x 24, K = 1e4, G = 1e3, dgamma = 1e-3, until X_max >= 0.5: a "
+            "crack) into a run directory and write its figures into DIR/figures."
+        ),
+    )
+    d.add_argument("--out", "-o", metavar="DIR", default="demo_out", help="[demo_out]")
+    d.add_argument("--nx", type=int, default=24, help="[24]")
+    d.add_argument("--ny", type=int, default=24, help="[24]")
+    d.add_argument("--seed", type=int, default=0, help="[0]")
+    d.add_argument("--max-events", type=int, default=2000, help="[2000]")
+    d.add_argument("--formats", default="png,pdf", help="[png,pdf]")
+    d.add_argument("--movie", action="store_true", help="also an animated GIF of the snapshots")
+    _add_output_options(d)
+    return ap
+
+
+# --------------------------------------------------------------------------------------------
+# Options: defaults < config file < command line
+# --------------------------------------------------------------------------------------------
+
+
+def load_config(file) -> dict:
+    """Options from a TOML file (flat keys as in :data:`RUN_KEYS`, '-' or '_'); the string
+    ``"none"`` switches an optional setting off. Raises :class:`UsageError` naming the key."""
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
+    try:
+        with open(file, "rb") as fh:
+            raw = tomllib.load(fh)
+    except OSError as exc:
+        raise UsageError(f"config file {file} cannot be read: {exc.strerror}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise UsageError(f"config file {file} is not valid TOML: {exc}") from exc
+    out = {}
+    for k, v in raw.items():
+        key = k.replace("-", "_")
+        if key not in RUN_KEYS:
+            raise UsageError(
+                f"config file {file}: unknown key {k!r}; known keys: {', '.join(RUN_KEYS)}"
+            )
+        kind = RUN_KEYS[key][0]
+        if isinstance(v, str) and v.lower() in ("none", "off") and key in _OPTIONAL:
+            out[key] = NONE
+            continue
+        ok = (
+            (kind is int and isinstance(v, int) and not isinstance(v, bool))
+            or (kind is float and isinstance(v, (int, float)) and not isinstance(v, bool))
+            or (kind is str and isinstance(v, str))
+        )
+        if not ok:
+            raise UsageError(
+                f"config file {file}: {key} must be a{'n' if kind is int else ''} "
+                f"{kind.__name__}, got {v!r}"
+            )
+        out[key] = float(v) if kind is float else v
+        if key in _CHOICES and v not in _CHOICES[key]:
+            raise UsageError(
+                f"config file {file}: {key} must be one of {', '.join(_CHOICES[key])}, got {v!r}"
+            )
+    return out
+
+
+def _merged(args, keys) -> tuple[dict, set]:
+    """``(options, explicitly given keys)`` from defaults, --config and the command line."""
+    conf = load_config(args.config) if getattr(args, "config", None) else {}
+    given = set()
+    opts = {}
+    for key in keys:
+        cli = getattr(args, key, None)
+        if cli is not None:
+            v, src = cli, "cli"
+        elif key in conf:
+            v, src = conf[key], "config"
+        else:
+            v, src = DEFAULTS[key], None
+        if src:
+            given.add(key)
+        opts[key] = None if v is NONE else v
+    return opts, given
+
+
+def default_snapshot_every(nx: int, stop_depth, max_events) -> int:
+    """About four snapshots along a straight crack to ``stop_depth`` (2 cells per row)."""
+    expected = max(1.0, 2.0 * (nx - 1) * (1.0 if stop_depth is None else stop_depth))
+    if max_events is not None:
+        expected = min(expected, max_events)
+    return max(1, int(expected // 4))
+
+
+# --------------------------------------------------------------------------------------------
+# Terminal output
+# --------------------------------------------------------------------------------------------
+
+
+class _Reporter:
+    """Progress bar (tqdm, stderr) and log lines (stdout) for one run."""
+
+    def __init__(self, *, quiet, progress, total=None, initial=0, dgamma=1.0):
+        self.quiet = quiet
+        show = (sys.stderr.isatty() and not quiet) if progress is None else bool(progress)
+        self.bar = None
+        self.dgamma = dgamma
+        self.n_warn = 0
+        if show:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(
+                total=total,
+                initial=initial,
+                unit="event",
+                desc=PROG,
+                dynamic_ncols=True,
+                file=sys.stderr,
+            )
+
+    def log(self, text):
+        if self.quiet:
+            return
+        if self.bar is not None:
+            self.bar.write(text, file=sys.stdout)
+        else:
+            print(text, flush=True)
+
+    def warn(self, text):
+        self.n_warn += 1
+        if self.n_warn > 20:
+            if self.n_warn == 21:
+                text = "further warnings are counted in run.json (n_nonconverged), not printed"
+            else:
+                return
+        if self.bar is not None:
+            self.bar.write(f"warning: {text}", file=sys.stderr)
+        else:
+            print(f"warning: {text}", file=sys.stderr, flush=True)
+
+    def on_event(self, ev, runner):
+        self.last, self.last_index = ev.record, ev.index
+        if self.bar is not None:
+            from .invasion import progress_fields
+
+            self.bar.update(1)
+            self.bar.set_postfix(**progress_fields(ev.record, runner.params), refresh=False)
+
+    def on_snapshot(self, snap, path):
+        r = getattr(self, "last", None)
+        obs = ""
+        if r is not None and snap.event == int(getattr(self, "last_index", -2)) + 1:
+            obs = f", dry fraction {float(r.dry_fraction):.4f}, X_max {float(r.X_max):.3f}"
+        self.log(
+            f"snapshot after event {snap.event}: p = {snap.p:.9g}, (p-1)/dgamma = "
+            f"{(snap.p - 1) / self.dgamma:.4f}{obs} -> {path.parent.name}/{path.name}"
+        )
+
+    def on_checkpoint(self, n, path):
+        if self.bar is None:  # with a bar the count is visible; keep logs short
+            self.log(f"checkpoint after {n} events -> {path.parent.name}/{path.name}")
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+class _StopFlag:
+    """SIGINT/SIGTERM set a flag checked at event boundaries; a second SIGINT aborts."""
+
+    def __init__(self, report):
+        self.signum = None
+        self.report = report
+        self.old = {}
+
+    def __call__(self) -> bool:
+        return self.signum is not None
+
+    def _handler(self, signum, frame):
+        if self.signum is not None:
+            if signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            return
+        self.signum = signum
+        name = signal.Signals(signum).name
+        self.report.log(
+            f"{name}: stopping at the next event boundary and writing a checkpoint "
+            "(Ctrl-C again aborts without one)"
+        )
+
+    def __enter__(self):
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self.old[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, h in self.old.items():
+            signal.signal(sig, h)
+
+
+def _setup_jax():
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+
+
+def _callbacks(rep):
+    from .io import Callbacks
+
+    return Callbacks(
+        on_event=rep.on_event,
+        on_snapshot=rep.on_snapshot,
+        on_checkpoint=rep.on_checkpoint,
+        on_message=lambda text: rep.warn(text) if text.startswith("warning") else rep.log(text),
+    )
+
+
+def _warning_printer(rep):
+    def show(message, category, filename, lineno, file=None, line=None):
+        rep.warn(str(message))
+
+    return show
+
+
+def _finish(outcome, rep, cmd, sigflag) -> int:
+    res = outcome.result
+    dg = float(res.params.dgamma)
+    last = (lambda a: float(a[-1])) if res.n_events else (lambda a: 0.0)
+    summary = (
+        f"{res.n_events} events, (p-1)/dgamma = {(res.p - 1) / dg:.4f}, dry fraction "
+        f"{last(res.observables.dry_fraction):.4f}, X_max {last(res.observables.X_max):.3f}"
+    )
+    if outcome.status == "finished":
+        rep.log(f"finished: {summary}, stop reason {res.stop_reason}; results in {outcome.path}")
+        return 0
+    if outcome.status == "interrupted":
+        name = signal.Signals(sigflag.signum).name if sigflag.signum else "request"
+        print(
+            f"{cmd}: interrupted by {name} after {summary}; checkpoint written. Continue with "
+            f"`jaxcrack resume {outcome.path}`",
+            file=sys.stderr,
+        )
+        return 128 + (sigflag.signum or signal.SIGINT)
+    print(
+        f"{cmd}: error: run failed at event {outcome.failed_event}: {outcome.error}. The state "
+        f"before that event is checkpointed in {outcome.path} (status 'failed'; see "
+        f"`jaxcrack info {outcome.path}`)",
+        file=sys.stderr,
+    )
+    return 1
+
+
+def _default_out(nx, ny) -> str:
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    return str(Path("runs") / f"{stamp}-{nx}x{ny}")
+
+
+def _model_inputs(opts):
+    """Lattice, params, gamma and gamma source from merged options (ValueError on bad input)."""
+    import jaxcrack as jc
+
+    from .io import load_gamma_file
+
+    lattice = jc.TriangularLattice(opts["nx"], opts["ny"])
+    params = jc.Params(
+        opts["K"], opts["G"], opts["dgamma"], nu=opts["nu"], b=opts["b"], dp=opts["dp"]
+    )
+    if opts.get("gamma_file"):
+        gfile = Path(opts["gamma_file"]).resolve()
+        gamma = load_gamma_file(gfile, lattice)
+        source = {"file": str(gfile)}
+    else:
+        gamma = jc.random_gamma(opts["seed"], lattice, opts["dgamma"])
+        source = {"seed": int(opts["seed"]), "generator": "jax.random.uniform (random_gamma)"}
+    return lattice, params, gamma, source
+
+
+def _sim_options(opts):
+    from .io import RUN_OPTIONS
+
+    return {k: opts[k] for k in RUN_OPTIONS}
+
+
+def cmd_run(args, *, label=None, cmd="jaxcrack run") -> int:
+    opts, given = _merged(args, list(RUN_KEYS))
+    if "seed" in given and opts.get("gamma_file"):
+        raise UsageError("give either seed or gamma_file, not both")
+    if opts["snapshot_every"] is None:
+        opts["snapshot_every"] = default_snapshot_every(
+            opts["nx"], opts["stop_depth"], opts["max_events"]
+        )
+    out = Path(opts["out"] or _default_out(opts["nx"], opts["ny"]))
+    _setup_jax()
+    from . import analytic
+    from .io import simulate_to_dir
+
+    lattice, params, gamma, source = _model_inputs(opts)
+    rep = _Reporter(
+        quiet=args.quiet, progress=args.progress, total=opts["max_events"], dgamma=opts["dgamma"]
+    )
+    try:
+        import numpy as np
+
+        gmin = float(np.min(np.asarray(gamma)[lattice.top_cells]))
+        if analytic.air_invades(float(params.K), float(params.G), gmin, params.nu):
+            pc = float(
+                analytic.onset_pressure(
+                    float(params.K), float(params.G), nu=params.nu, gamma_min=gmin
+                )
+            )
+            onset = (
+                f"analytic onset p_c = {pc:.9g} ((p_c-1)/dgamma = {(pc - 1) / opts['dgamma']:.4f})"
+            )
+        else:
+            onset = "K + G below the hardness condition"
+        rep.log(
+            f"{cmd}: {lattice.nx} x {lattice.ny} lattice ({lattice.num_cells} cells), "
+            f"K = {opts['K']:g}, G = {opts['G']:g}, dgamma = {opts['dgamma']:g}, "
+            f"nu = {opts['nu']:g}, gamma {json.dumps(source)}; {onset}; -> {out}"
+        )
+        with _StopFlag(rep) as flag, warnings.catch_warnings():
+            warnings.simplefilter("always", RuntimeWarning)
+            warnings.showwarning = _warning_printer(rep)
+            outcome = simulate_to_dir(
+                out,
+                lattice,
+                gamma,
+                params,
+                gamma_source=source,
+                **_sim_options(opts),
+                checkpoint_every=opts["checkpoint_every"],
+                checkpoint_seconds=opts["checkpoint_seconds"],
+                keep_checkpoints=opts["keep_checkpoints"],
+                overwrite=getattr(args, "overwrite", False),
+                label=label,
+                should_stop=flag,
+                callbacks=_callbacks(rep),
+            )
+    finally:
+        rep.close()
+    args._outcome = outcome
+    return _finish(outcome, rep, cmd, flag)
+
+
+def cmd_resume(args) -> int:
+    keys = [k for k in RUN_KEYS if k not in _CADENCE and k != "out"]
+    conf = load_config(args.config) if args.config else {}
+    expect = {}
+    for key in keys:
+        v = getattr(args, key, None)
+        if v is None:
+            v = conf.get(key)
+        if v is not None and key not in ("seed", "gamma_file"):
+            expect[key] = None if v is NONE else v
+    _setup_jax()
+    from .io import read_manifest, resume_dir
+
+    path = Path(args.dir)
+    m = read_manifest(path)
+    src = m.get("gamma", {}).get("source") or {}
+    for key in ("seed", "gamma_file"):
+        v = getattr(args, key, None)
+        if v is None:
+            v = conf.get(key)
+        have = src.get("seed") if key == "seed" else src.get("file")
+        if v is not None and v is not NONE:
+            want = str(Path(v).resolve()) if key == "gamma_file" else v
+            if want != have:
+                raise UsageError(
+                    f"refusing to resume {path} with different settings ({key}: {have!r} in the "
+                    f"run directory, {v!r} given)"
+                )
+    if m.get("status") == "finished":
+        print(f"jaxcrack resume: {path} is already finished ({m.get('n_events')} events)")
+        return 0
+    rep = _Reporter(
+        quiet=args.quiet,
+        progress=args.progress,
+        total=m["options"].get("max_events"),
+        initial=int(m.get("n_events") or 0),
+        dgamma=float(m["params"]["dgamma"]),
+    )
+    try:
+        rep.log(f"jaxcrack resume: {path} (status {m.get('status')}, {m.get('n_events')} events)")
+        with _StopFlag(rep) as flag, warnings.catch_warnings():
+            warnings.simplefilter("always", RuntimeWarning)
+            warnings.showwarning = _warning_printer(rep)
+            outcome = resume_dir(
+                path,
+                expect=expect,
+                checkpoint_every=args.checkpoint_every,
+                checkpoint_seconds=args.checkpoint_seconds,
+                should_stop=flag,
+                callbacks=_callbacks(rep),
+            )
+        if rep.bar is not None and outcome.resumed_from is not None:
+            rep.bar.n = outcome.result.n_events
+    finally:
+        rep.close()
+    return _finish(outcome, rep, "jaxcrack resume", flag)
+
+
+def _formats(text):
+    fmts = tuple(f.strip().lstrip(".").lower() for f in text.split(",") if f.strip())
+    bad = [f for f in fmts if f not in ("png", "pdf", "svg", "jpg", "jpeg", "eps", "ps")]
+    if bad or not fmts:
+        raise UsageError(
+            f"formats must be a comma-separated list of png, pdf, svg, ...; got {text!r}"
+        )
+    return fmts
+
+
+def _plot_dir(path, folder, formats, scale, frames, movie, rep):
+    from .io import load_run
+    from .plot import save_run_figures
+
+    res = load_run(path, on_message=rep.warn)
+    paths = save_run_figures(res, folder, formats=formats, scale=scale, frames=frames, movie=movie)
+    rep.log(f"wrote {len(paths)} figure files to {folder}")
+    return res, paths
+
+
+def cmd_plot(args) -> int:
+    formats = _formats(args.formats)
+    if not (args.scale > 0 and math.isfinite(args.scale)):
+        raise UsageError(f"scale must be > 0, got {args.scale}")
+    _setup_jax()
+    path = Path(args.dir)
+    folder = Path(args.out) if args.out else path / "figures"
+    rep = _Reporter(quiet=args.quiet, progress=False)
+    from .io import read_manifest
+
+    read_manifest(path)
+    _plot_dir(path, folder, formats, args.scale, args.frames, args.movie, rep)
+    return 0
+
+
+def cmd_info(args) -> int:
+    from .io import run_summary
+
+    s = run_summary(args.dir)
+    if args.json:
+        print(json.dumps(s, indent=2))
+        return 0
+    m = s["manifest"]
+    p = m["params"]
+    o = m["options"]
+    v = m["versions"]
+    lat = m["lattice"]
+    lines = [
+        f"run directory  {s['path']}" + (f"  (label: {m['label']})" if m.get("label") else ""),
+        f"status         {m['status']}"
+        + (f", stop reason {m['stop_reason']}" if m["status"] != "running" else "")
+        + (f"; error: {m['error']}" if m.get("error") else ""),
+        f"lattice        {lat['nx']} x {lat['ny']} vertices ({2 * lat['ny'] * (lat['nx'] - 1)} "
+        "cells)",
+        "parameters     "
+        + ", ".join(f"{k} = {p[k]:g}" for k in ("K", "G", "dgamma", "nu", "b"))
+        + f", dp = {p['dp']:.6g}",
+        f"gamma          {json.dumps(m['gamma'].get('source'))}, sha256 "
+        f"{m['gamma']['sha256'][:16]}...",
+        "options        " + ", ".join(f"{k} = {o[k]}" for k in o if o[k] is not None),
+        f"versions       jaxcrack {v.get('jaxcrack')}, jax {v.get('jax')}, jaxlib "
+        f"{v.get('jaxlib')}, numpy {v.get('numpy')}, x64 {v.get('x64')}, backend "
+        f"{v.get('backend')}",
+        f"created        {m.get('created')}, updated {m.get('updated')}, "
+        f"{len(m.get('sessions', []))} session(s), compute {m.get('wall_time_s', 0):.1f} s",
+    ]
+    ck = ", ".join(
+        f"{c['n_events']} ({'ok' if c['valid'] else 'CORRUPT'})" for c in s["checkpoints"]
+    )
+    lines.append(f"checkpoints    after events: {ck or 'none'}")
+    lines.append(
+        f"snapshots      {len(s['snapshots'])} (after events {s['snapshots'][:8]}"
+        + (" ...)" if len(s["snapshots"]) > 8 else ")")
+    )
+    st = s["state"]
+    if st is not None:
+        lines.append(
+            f"last state     {st['n_events']} events, p = {st['p']:.9g}, (p-1)/dgamma = "
+            f"{st['(p-1)/dgamma']:.4f}, dry fraction {st['dry_fraction']:.4f}, X_max "
+            f"{st['X_max']:.3f}, X_0 {st['X_0']:.4f}, all converged {st['all_converged']}"
+        )
+    else:
+        lines.append("last state     no valid checkpoint")
+    print("\n".join(lines))
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .io import MANIFEST, read_manifest
+
+    formats = _formats(args.formats)
+    out = Path(args.out)
+    overwrite = False
+    if (out / MANIFEST).exists():
+        try:
+            overwrite = read_manifest(out).get("label") == "demo"
+        except ValueError:
+            overwrite = False
+        if not overwrite:
+            raise UsageError(
+                f"{out} holds a run that jaxcrack demo did not write; choose another --out"
+            )
+    ns = argparse.Namespace(
+        config=None,
+        out=str(out),
+        overwrite=overwrite,
+        nx=args.nx,
+        ny=args.ny,
+        seed=args.seed,
+        max_events=args.max_events,
+        stop_depth=0.5,
+        K=1e4,
+        G=1e3,
+        dgamma=1e-3,
+        quiet=args.quiet,
+        progress=args.progress,
+    )
+    t0 = time.perf_counter()
+    code = cmd_run(ns, label="demo", cmd="jaxcrack demo")
+    if code != 0:
+        return code
+    rep = _Reporter(quiet=args.quiet, progress=False)
+    res, paths = _plot_dir(out, out / "figures", formats, 5.0, False, args.movie, rep)
+    from .plot import onset_reduced_pressure
+
+    if res.n_events:
+        x_first = (float(res.events.p[0]) - 1) / float(res.params.dgamma)
+        rep.log(
+            f"first flip at (p-1)/dgamma = {x_first:.4f}; analytic onset "
+            f"{onset_reduced_pressure(res):.4f} (one pressure step = 1/500)"
+        )
+    rep.log(f"demo done in {time.perf_counter() - t0:.1f} s: figures in {out / 'figures'}")
+    for q in paths:
+        if q.suffix == ".png":
+            rep.log(f"  {q}")
+    return 0
+
+
+def main(argv=None) -> int:
+    """Entry point of the ``jaxcrack`` command; returns the exit code."""
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    cmd = f"{PROG} {args.command}"
+    handlers = {
+        "run": cmd_run,
+        "resume": cmd_resume,
+        "plot": cmd_plot,
+        "info": cmd_info,
+        "demo": cmd_demo,
+    }
+    try:
+        return handlers[args.command](args)
+    except KeyboardInterrupt:
+        print(
+            f"{cmd}: aborted; the newest checkpoint is kept (resume with `jaxcrack resume`)",
+            file=sys.stderr,
+        )
+        return 130
+    except ValueError as exc:  # invalid input (RunDirError is one)
+        print(f"{cmd}: error: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:
+        print(f"{cmd}: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        if os.environ.get("JAXCRACK_DEBUG"):
+            raise
+        return 1
+
+
+def console_main() -> None:  # pragma: no cover - the installed script
+    sys.exit(main())
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

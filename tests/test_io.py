@@ -1,0 +1,268 @@
+"""Run directories (jaxcrack.io): load_run round trips, files readable with NumPy and the
+standard library, in-process interrupt and resume, corrupted checkpoints, refusals."""
+
+import csv
+import hashlib
+import io
+import json
+import warnings
+
+import numpy as np
+import pytest
+
+import jaxcrack as jc
+from jaxcrack import io as jio
+
+OPTS = dict(max_events=8, snapshot_every=3)
+
+
+@pytest.fixture(scope="module")
+def case():
+    lat = jc.TriangularLattice(6, 6)
+    prm = jc.Params(1e4, 1e3, 1e-3)
+    gamma = jc.random_gamma(4, lat, 1e-3)
+    ref = jc.simulate(lat, gamma, prm, progress=False, **OPTS)
+    return lat, prm, gamma, ref
+
+
+def assert_same_result(a, b):
+    """Exactly the same run: every event column, observables, final state and snapshots."""
+    assert a.n_events == b.n_events
+    for name in a.events._fields:
+        x, y = getattr(a.events, name), getattr(b.events, name)
+        assert x.dtype == y.dtype, name
+        assert np.array_equal(x, y), name
+    for name in a.observables._fields:
+        assert np.array_equal(getattr(a.observables, name), getattr(b.observables, name)), name
+    assert np.array_equal(a.phi, b.phi) and np.array_equal(a.u, b.u)
+    assert a.p == b.p and a.p_index == b.p_index and a.onset_index == b.onset_index
+    assert a.stop_reason == b.stop_reason
+    assert [s.event for s in a.snapshots] == [s.event for s in b.snapshots]
+    for s, t in zip(a.snapshots, b.snapshots, strict=True):
+        assert s.p == t.p and s.p_index == t.p_index
+        assert np.array_equal(s.u, t.u) and np.array_equal(s.phi, t.phi)
+    assert np.array_equal(a.gamma, b.gamma)
+    assert (a.lattice.nx, a.lattice.ny) == (b.lattice.nx, b.lattice.ny)
+    for k in ("K", "G", "dgamma", "nu", "b", "dp"):
+        assert float(getattr(a.params, k)) == float(getattr(b.params, k)), k
+    assert a.solver == b.solver and a.gtol == b.gtol
+
+
+def run_dir(path, case, **kw):
+    lat, prm, gamma, _ = case
+    return jio.simulate_to_dir(path, lat, gamma, prm, gamma_source={"seed": 4}, **OPTS, **kw)
+
+
+@pytest.fixture(scope="module")
+def finished(case, tmp_path_factory):
+    path = tmp_path_factory.mktemp("io") / "run"
+    out = run_dir(path, case, checkpoint_every=2)
+    return path, out
+
+
+def test_simulate_to_dir_and_load_run_equal_simulate(case, finished):
+    path, out = finished
+    ref = case[3]
+    assert out.status == "finished" and out.error is None
+    assert_same_result(out.result, ref)
+    loaded = jc.load_run(path)
+    assert_same_result(loaded, ref)
+    assert loaded.versions["x64"] is True and loaded.versions["jax"] == ref.versions["jax"]
+    assert [c[0] for c in jio.list_checkpoints(path)] == [6, 8]  # the newest two are kept
+
+
+def test_files_are_readable_without_jaxcrack(case, finished):
+    path, _ = finished
+    ref = case[3]
+    m = json.loads((path / "run.json").read_text())
+    assert m["format"] == "jaxcrack-run" and m["status"] == "finished"
+    assert m["lattice"] == {"nx": 6, "ny": 6} and m["params"]["K"] == 1e4
+    assert m["versions"]["x64"] is True and {"jax", "jaxlib", "jaxcrack"} <= set(m["versions"])
+    assert m["options"]["max_events"] == 8 and m["stop_reason"] == "max_events"
+    gamma_bytes = (path / "gamma.npy").read_bytes()
+    assert hashlib.sha256(gamma_bytes).hexdigest() == m["gamma"]["sha256"]
+    assert np.array_equal(np.load(path / "gamma.npy"), np.asarray(case[2]))
+
+    ckpt = path / m["latest_checkpoint"]
+    z = np.load(ckpt)  # no pickles anywhere
+    h = hashlib.sha256()  # the checksum recipe of the README
+    for k in sorted(set(z.files) - {"checksum"}):
+        a = np.ascontiguousarray(z[k])
+        for part in (k.encode(), a.dtype.str.encode(), repr(a.shape).encode(), a.tobytes()):
+            h.update(part)
+    assert h.hexdigest() == str(z["checksum"])
+    assert int(z["n_events"]) == 8
+    assert np.array_equal(z["event_cell"], ref.events.cell)
+    assert np.array_equal(z["event_margin"], ref.events.margin)
+    assert np.array_equal(z["event_p"], ref.events.p)
+    assert np.array_equal(z["event_X_max"], ref.observables.X_max)
+    assert np.array_equal(z["u"], ref.u) and np.array_equal(z["phi"], ref.phi)
+    assert z["snapshot_events"].tolist() == [3, 6]
+
+    snap = np.load(path / "snapshots" / "snap-000000003.npz")
+    assert int(snap["event"]) == 3 and snap["u"].shape == (36, 2) and snap["phi"].shape == (60,)
+    assert sorted(p.name for p in (path / "snapshots").iterdir()) == [
+        "snap-000000003.npz",
+        "snap-000000006.npz",
+        "snap-000000008.npz",  # the final state
+    ]
+    with open(path / "events.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 8
+    assert [int(r["cell"]) for r in rows] == ref.events.cell.tolist()
+    assert [float(r["margin"]) for r in rows] == ref.events.margin.tolist()  # repr round-trips
+    assert {"p", "(p-1)/dgamma", "X_0", "X_1", "converged"} <= set(rows[0])
+
+
+def test_interrupt_then_resume_in_process(case, tmp_path):
+    path = tmp_path / "run"
+    calls = {"n": 0}
+    seen = []
+
+    def stop():
+        calls["n"] += 1
+        return calls["n"] > 5  # five steps, then stop at the event boundary
+
+    cb = jio.Callbacks(on_event=lambda ev, runner: seen.append(ev.index))
+    out = run_dir(path, case, checkpoint_every=100, should_stop=stop, callbacks=cb)
+    assert out.status == "interrupted" and seen == [0, 1, 2, 3, 4]
+    part = jc.load_run(path)
+    assert part.stop_reason == "interrupted" and part.n_events == 5
+    assert np.array_equal(part.events.cell, case[3].events.cell[:5])
+    assert json.loads((path / "run.json").read_text())["status"] == "interrupted"
+    msgs = []
+    res = jio.resume_dir(path, callbacks=jio.Callbacks(on_message=msgs.append))
+    assert res.status == "finished" and res.resumed_from == 5
+    assert any("resuming from" in m for m in msgs)
+    assert_same_result(res.result, case[3])
+    assert_same_result(jc.load_run(path), case[3])
+    m = json.loads((path / "run.json").read_text())
+    assert [s["from_event"] for s in m["sessions"]] == [0, 5]
+
+
+def _interrupted_with_two_checkpoints(case, path):
+    n = {"k": 0}
+
+    def stop():
+        n["k"] += 1
+        return n["k"] > 5
+
+    run_dir(path, case, checkpoint_every=2, should_stop=stop)
+    return [k for k, _ in jio.list_checkpoints(path)]
+
+
+@pytest.mark.parametrize("damage", ["truncate", "bad_checksum"])
+def test_corrupt_newest_checkpoint_is_detected_and_the_previous_used(case, tmp_path, damage):
+    path = tmp_path / "run"
+    assert _interrupted_with_two_checkpoints(case, path) == [4, 5]
+    newest = path / "checkpoints" / "ckpt-000000005.npz"
+    if damage == "truncate":
+        data = newest.read_bytes()
+        newest.write_bytes(data[: len(data) // 3])
+    else:  # a valid zip whose arrays no longer match the stored SHA-256
+        with np.load(newest) as z:
+            arrays = {k: z[k] for k in z.files}
+        arrays["event_margin"][-1] = np.nextafter(arrays["event_margin"][-1], np.inf)
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        newest.write_bytes(buf.getvalue())
+    with pytest.raises(jio.CheckpointError, match="checksum|cannot be read"):
+        jio.read_checkpoint(newest)
+    info = jio.run_summary(path)
+    assert [(c["n_events"], c["valid"]) for c in info["checkpoints"]] == [(5, False), (4, True)]
+    assert info["state"]["n_events"] == 4
+    assert jc.load_run(path).n_events == 4
+    msgs = []
+    res = jio.resume_dir(path, callbacks=jio.Callbacks(on_message=msgs.append))
+    assert res.resumed_from == 4 and any("ckpt-000000005.npz" in m for m in msgs)
+    assert (path / "checkpoints" / "ckpt-000000005.npz.corrupt").exists()
+    assert_same_result(res.result, case[3])
+
+
+def test_refusals(case, finished, tmp_path):
+    import shutil
+
+    lat, prm, gamma, _ = case
+    src, _ = finished
+    with pytest.raises(jio.RunDirError, match="K: 10000.0 in the run directory, 20000.0 given"):
+        jio.resume_dir(src, expect={"K": 2e4})
+    with pytest.raises(jio.RunDirError, match="nx: 6 in the run directory, 8 given"):
+        jio.resume_dir(src, expect={"nx": 8})
+    # the same directory with other parameters or another lattice: refused, named
+    with pytest.raises(jio.RunDirError, match="different parameters.*G: 1000.0"):
+        jio.simulate_to_dir(src, lat, gamma, jc.Params(1e4, 2e3, 1e-3), **OPTS)
+    lat8 = jc.TriangularLattice(8, 6)
+    with pytest.raises(jio.RunDirError, match="nx: 6 in the run directory, 8 given"):
+        jio.simulate_to_dir(src, lat8, jc.random_gamma(0, lat8, 1e-3), prm, **OPTS)
+    with pytest.raises(jio.RunDirError, match="already holds this run"):
+        jio.simulate_to_dir(src, lat, gamma, prm, gamma_source={"seed": 4}, **OPTS)
+
+    def copy(name, edit):
+        dst = tmp_path / name
+        shutil.copytree(src, dst)
+        m = json.loads((dst / "run.json").read_text())
+        m["status"] = "interrupted"
+        edit(m, dst)
+        (dst / "run.json").write_text(json.dumps(m))
+        return dst
+
+    edited = copy("edited", lambda m, d: m["params"].update(K=2e4))
+    with pytest.raises(jio.RunDirError, match="fingerprint"):
+        jio.resume_dir(edited)
+    major = copy("major", lambda m, d: m["versions"].update(jaxcrack="7.0.0"))
+    with pytest.raises(jio.RunDirError, match="jaxcrack 7.0.0.*different major version"):
+        jio.resume_dir(major)
+    regamma = copy("gamma", lambda m, d: np.save(d / "gamma.npy", np.asarray(gamma) * 1.0001))
+    with pytest.raises(jio.RunDirError, match="gamma.npy does not match"):
+        jio.resume_dir(regamma)
+    with pytest.raises(jio.RunDirError, match="not a jaxcrack run directory"):
+        jio.resume_dir(tmp_path)
+    with pytest.raises(ValueError, match="checkpoint_every"):
+        run_dir(tmp_path / "x", case, checkpoint_every=0)
+    with pytest.raises(ValueError, match="keep_checkpoints"):
+        run_dir(tmp_path / "x", case, keep_checkpoints=1)
+    assert not (tmp_path / "x").exists()  # nothing written for invalid input
+
+
+def test_failed_run_keeps_the_last_good_state(case, tmp_path):
+    lat, prm, gamma, _ = case
+    path = tmp_path / "fail"
+    out = jio.simulate_to_dir(
+        path, lat, gamma, prm, max_events=2, maxiter=5, on_nonconvergence="raise"
+    )
+    assert out.status == "failed" and out.failed_event == 0
+    assert "NonConvergenceError" in out.error and "event 0" in out.error
+    m = json.loads((path / "run.json").read_text())
+    assert m["status"] == "failed" and "event 0" in m["error"]
+    res = jc.load_run(path)
+    assert res.n_events == 0 and res.stop_reason == "failed"
+
+
+def test_save_run_round_trip_of_a_batch(case, tmp_path):
+    lat, prm, _, _ = case
+    gammas = np.stack([np.asarray(jc.random_gamma(s, lat, 1e-3)) for s in (1, 2)])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        lanes = jc.simulate_batch(lat, gammas, prm, max_events=4, snapshot_every=2, progress=False)
+    for b, r in enumerate(lanes):
+        jc.save_run(r, tmp_path / f"lane{b}")
+        assert_same_result(jc.load_run(tmp_path / f"lane{b}"), r)
+    with pytest.raises(jio.RunDirError, match="save_run"):
+        jio.resume_dir(tmp_path / "lane0")
+    with pytest.raises(jio.RunDirError, match="already holds"):
+        jc.save_run(lanes[0], tmp_path / "lane0")
+
+
+def test_gamma_file_formats(tmp_path):
+    lat = jc.TriangularLattice(4, 4)
+    g = np.linspace(0.999, 1.001, lat.num_cells)
+    np.save(tmp_path / "g.npy", g)
+    np.savez(tmp_path / "g.npz", gamma=g)
+    np.savetxt(tmp_path / "g.txt", g)
+    for name in ("g.npy", "g.npz", "g.txt"):
+        assert np.array_equal(jio.load_gamma_file(tmp_path / name, lat), g)
+    np.save(tmp_path / "short.npy", g[:-1])
+    with pytest.raises(ValueError, match="gamma must have shape"):
+        jio.load_gamma_file(tmp_path / "short.npy", lat)
+    with pytest.raises(ValueError, match="gamma_file .* does not exist"):
+        jio.load_gamma_file(tmp_path / "nope.npy", lat)
