@@ -566,7 +566,7 @@ def cmd_resume(args) -> int:
         if v is not None and key not in ("seed", "gamma_file"):
             expect[key] = None if v is NONE else v
     _setup_jax()
-    from .io import read_manifest, resume_dir
+    from .io import check_expected, read_manifest, resume_dir
 
     path = Path(args.dir)
     m = read_manifest(path)
@@ -583,6 +583,7 @@ def cmd_resume(args) -> int:
                     f"refusing to resume {path} with different settings ({key}: {have!r} in the "
                     f"run directory, {v!r} given)"
                 )
+    check_expected(path, m, expect)
     if m.get("status") == "finished":
         print(f"jaxcrack resume: {path} is already finished ({m.get('n_events')} events)")
         return 0

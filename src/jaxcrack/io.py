@@ -72,6 +72,7 @@ __all__ = [
     "load_run",
     "save_run",
     "run_summary",
+    "check_expected",
     "load_gamma_file",
     "RUN_OPTIONS",
 ]
@@ -861,17 +862,7 @@ def resume_dir(
         raise RunDirError(f"{path} was written by save_run and holds no run options to resume")
     lattice_d, params_d = manifest["lattice"], manifest["params"]
     options = manifest["options"]
-    if expect:
-        given = {k: v for k, v in expect.items() if v is not None}
-        have = {**lattice_d, **params_d, **options}
-        unknown = sorted(set(given) - set(have))
-        if unknown:
-            raise RunDirError(f"unknown run settings {unknown}")
-        diffs = _diff({k: have[k] for k in given}, given)
-        if diffs:
-            raise RunDirError(
-                f"refusing to resume {path} with different settings (" + "; ".join(diffs) + ")"
-            )
+    check_expected(path, manifest, expect)
     gamma = _load_gamma(path, manifest)
     fp = _fingerprint(lattice_d, params_d, manifest["gamma"]["sha256"], options)
     if fp != manifest["fingerprint"]:
@@ -959,6 +950,23 @@ def resume_dir(
         )
     _write_manifest(path, manifest)
     return _drive(path, manifest, runner, should_stop, cb, resumed_from=n0)
+
+
+def check_expected(path, manifest: dict, expect: dict | None) -> None:
+    """Raise :class:`RunDirError` naming every setting in ``expect`` (lattice sizes,
+    parameters, run options; ``None`` values ignored) that differs from the run's."""
+    if not expect:
+        return
+    given = {k: v for k, v in expect.items() if v is not None}
+    have = {**manifest["lattice"], **manifest["params"], **manifest["options"]}
+    unknown = sorted(set(given) - set(have))
+    if unknown:
+        raise RunDirError(f"unknown run settings {unknown}")
+    diffs = _diff({k: have[k] for k in given}, given)
+    if diffs:
+        raise RunDirError(
+            f"refusing to resume {path} with different settings (" + "; ".join(diffs) + ")"
+        )
 
 
 def _remove_temp_files(path: Path) -> None:
