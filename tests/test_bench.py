@@ -1,0 +1,132 @@
+"""The benchmark harness (scripts/bench_relax.py) runs and reports every column.
+
+No timing assertions: benchmarks are not timed tests (issue 4).
+"""
+
+import importlib
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "scripts" / "bench_relax.py"
+
+SOLVER_COLUMNS = (
+    "events_run",
+    "subset",
+    "grad_evals_median",
+    "grad_evals_mean",
+    "iterations_median",
+    "wall_ms_median",
+    "wall_ms_mean",
+    "compile_s",
+    "grad_norm_median",
+    "grad_norm_max",
+    "converged_fraction",
+    "accuracy_max_dtrU",
+    "accuracy_median_dtrU",
+    "dE_max",
+)
+PER_EVENT = ("event", "iterations", "grad_evals", "grad_norm", "converged", "wall_s", "dtrU")
+REFERENCE = (
+    "events",
+    "ref_gtol",
+    "wall_s",
+    "ref_converged_fraction",
+    "ref_grad_norm_max",
+    "ref_not_converged_events",
+)
+S4_COLUMNS = (
+    "lanes",
+    "events_total",
+    "wall_s",
+    "events_per_s",
+    "compile_s",
+    "single_lane_events_per_s",
+    "batch_speedup",
+    "converged_fraction",
+    "grad_evals_median",
+)
+MICRO = (
+    "bytes_total",
+    "bound_us_dram",
+    "value_and_grad_us",
+    "grad_us",
+    "in_loop_value_and_grad_us",
+    "ratio_in_loop",
+)
+
+
+def _pick_solvers():
+    solvers = [s for s in importlib.import_module("jaxcrack.relax").SOLVERS if s != "auto"]
+    picked = [s for s in ("lbfgs", "jaxopt-lbfgs") if s in solvers]
+    return picked or solvers[:2]
+
+
+def test_bench_quick(tmp_path):
+    solvers = _pick_solvers()
+    out = tmp_path / "bench.json"
+    md = tmp_path / "bench.md"
+    cmd = [
+        sys.executable,
+        str(SCRIPT),
+        "--quick",
+        "--events",
+        "2",
+        "--scenarios",
+        "S1,S4,micro",
+        "--solvers",
+        ",".join(solvers),
+        "--s4-solvers",
+        "auto",
+        "--out",
+        str(out),
+        "--markdown",
+        str(md),
+    ]
+    env = dict(os.environ, JAX_ENABLE_X64="1")
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT, env=env)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    assert "jax.devices()" in proc.stdout
+    res = json.loads(out.read_text())
+
+    for key in ("cpu", "cores", "jax", "jaxlib", "devices", "loadavg_start"):
+        assert key in res["machine"], key
+    s1 = res["scenarios"]["S1"]
+    for key in REFERENCE:
+        assert key in s1["reference"], key
+    assert s1["reference"]["events"] >= 1
+    assert set(solvers) <= set(s1["solvers"])
+    assert s1["default_solver"] in s1["solvers"]
+    for name, row in s1["solvers"].items():
+        assert row["error"] is None, (name, row["error"])
+        for col in SOLVER_COLUMNS:
+            assert col in row and row[col] is not None, (name, col)
+        assert row["events_run"] == len(row["per_event"]) >= 1
+        for ev in row["per_event"]:
+            for col in PER_EVENT:
+                assert col in ev, (name, col)
+        assert 0.0 <= row["converged_fraction"] <= 1.0
+    if "jaxopt-lbfgs" in solvers:
+        r = s1["ratios_vs_jaxopt_lbfgs"]
+        assert r is not None and r["common_events"] >= 1
+        for key in ("grad_evals_ratio", "wall_speedup", "accuracy_default", "accuracy_baseline"):
+            assert r[key] is not None, key
+
+    s4 = res["scenarios"]["S4"]["solvers"]["auto"]
+    assert s4["error"] is None, s4["error"]
+    for col in S4_COLUMNS:
+        assert s4.get(col) is not None, col
+
+    assert res["micro"]["bandwidth_numpy_copy_GBps"] > 0
+    assert len(res["micro"]["sizes"]) == 2
+    for size in res["micro"]["sizes"].values():
+        for col in MICRO:
+            assert size.get(col) is not None, col
+
+    text = md.read_text()
+    assert "#### S1" in text and "#### S4" in text and "Energy + gradient" in text
+    for name in solvers:
+        assert f"| {name}" in text
