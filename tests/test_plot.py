@@ -1,11 +1,10 @@
-"""Smoke tests of the figures (jaxcrack.plot) and of scripts/demo.py on tiny lattices."""
+"""Smoke tests of the figures (jaxcrack.plot) on tiny lattices, and of the scripts/demo.py
+wrapper (the demo itself is tested in test_cli.py)."""
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import csv  # noqa: E402
-import json  # noqa: E402
 import os  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
@@ -107,34 +106,72 @@ def test_plot_into_given_axes(tmp_path, small_result):
     _png_ok(plot.save_figure(fig, tmp_path / "both", formats=("png",))[0])
 
 
-def test_demo_end_to_end(tmp_path):
-    out = tmp_path / "demo"
+def test_snapshot_series_frames_and_movie(tmp_path, small_result):
+    from PIL import Image
+
+    r = small_result
+    assert [s.event for s in r.snapshots] == [2, 4, 5]
+    _png_ok(plot.save_figure(plot.plot_snapshot_series(r), tmp_path / "series", "png")[0])
+    frames = plot.save_snapshot_frames(r, tmp_path / "frames")
+    assert [f.name for f in frames] == ["frame-0000.png", "frame-0001.png", "frame-0002.png"]
+    sizes = set()
+    for f in frames:
+        _png_ok(f)
+        with Image.open(f) as im:
+            sizes.add(im.size)
+    assert len(sizes) == 1  # one size and one set of axes limits: a movie of them is steady
+    gif = plot.save_snapshot_movie(r, tmp_path / "run.gif", fps=2)
+    with Image.open(gif) as im:
+        assert im.format == "GIF" and im.n_frames == 3
+
+
+def test_drying_curves_mark_the_analytic_onset(small_result):
+    r = small_result
+    top = r.lattice.top_cells
+    pc = float(
+        jaxcrack.analytic.onset_pressure(
+            r.params.K, r.params.G, gamma_min=float(np.min(np.asarray(r.gamma)[top]))
+        )
+    )
+    x_c = plot.onset_reduced_pressure(r)
+    assert x_c == pytest.approx((pc - 1) / r.params.dgamma, rel=1e-12)
+    ax = plot.plot_drying_curves(r).axes[0]
+    vlines = [ln for ln in ax.get_lines() if np.ptp(ln.get_xdata()) == 0]
+    assert any(float(ln.get_xdata()[0]) == pytest.approx(x_c) for ln in vlines)
+    # the first flip lies at most one pressure step past the analytic onset
+    assert 0 <= (r.events.p[0] - pc) <= float(r.params.dp) + 1e-12
+
+
+def test_save_run_figures(tmp_path, small_result):
+    paths = plot.save_run_figures(small_result, tmp_path / "f", formats=("png",), movie=True)
+    names = sorted(p.name for p in paths)
+    assert names == sorted(
+        ["snapshot.png", "snapshots.png", "drying_curves.png", "delta_x.png", "snapshots.gif"]
+    )
+    for p in paths:
+        assert p.stat().st_size > 1024
+
+
+def test_80x80_snapshot_renders_in_seconds(tmp_path):
+    import time
+
+    lat = jaxcrack.TriangularLattice(80, 80)
+    params = jaxcrack.Params(**PARAMS)
+    p = 1.0075
+    u = np.array(jaxcrack.analytic.uniaxial_displacement(lat, p, params.K, params.G))
+    phi = (np.random.default_rng(0).random(lat.num_cells) < 0.05).astype(float)
+    t0 = time.perf_counter()
+    fig = plot.plot_snapshot(lat, u, phi, p, params)
+    paths = plot.save_figure(fig, tmp_path / "big")
+    assert time.perf_counter() - t0 < 30  # about 2 s here; a loop of patches takes minutes
+    _png_ok(paths[0])
+    assert lat.num_cells == 12640
+
+
+def test_demo_script_is_the_cli_demo():
     env = dict(os.environ, MPLBACKEND="Agg")
-    cmd = [sys.executable, str(DEMO), "--nx", "8", "--ny", "8", "--max-events", "5"]
-    cmd += ["--out", str(out), "--no-progress"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, str(DEMO), "--help"], capture_output=True, text=True, env=env, timeout=120
+    )
     assert proc.returncode == 0, proc.stderr
-    assert str(out.resolve()) in proc.stdout
-    for name in ("snapshot", "snapshots", "drying_curves", "delta_x"):
-        _png_ok(out / f"{name}.png")
-        assert (out / f"{name}.pdf").stat().st_size > 1024
-    with open(out / "events.csv") as fh:
-        rows = list(csv.DictReader(fh))
-    assert len(rows) == 5
-    assert {"index", "p", "(p-1)/dgamma", "cell", "dry", "X_0", "X_1"} <= set(rows[0])
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["n_events"] == 5
-    assert summary["stop_reason"] == "max_events"
-    assert summary["parameters"]["nx"] == 8
-    assert summary["versions"]["x64"] is True
-    assert summary["wall_time_s"]["simulate"] > 0
-
-
-def test_demo_fails_cleanly(tmp_path):
-    # K + G below the hardness condition: air never invades, simulate raises ValueError
-    env = dict(os.environ, MPLBACKEND="Agg")
-    cmd = [sys.executable, str(DEMO), "--nx", "6", "--ny", "6", "--K", "1", "--G", "0.5"]
-    cmd += ["--out", str(tmp_path / "bad"), "--no-progress"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
-    assert proc.returncode == 1
-    assert "demo: error" in proc.stderr
+    assert "usage: jaxcrack demo" in proc.stdout and "--out" in proc.stdout

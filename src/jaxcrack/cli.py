@@ -747,7 +747,7 @@ def cmd_demo(args) -> int:
         )
     rep.log(f"demo done in {time.perf_counter() - t0:.1f} s: figures in {out / 'figures'}")
     for q in paths:
-        if q.suffix == ".png":
+        if q.suffix in (".png", ".gif"):
             rep.log(f"  {q}")
     return 0
 

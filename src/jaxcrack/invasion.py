@@ -873,7 +873,7 @@ def progress_fields(r, params) -> dict:
     fraction, X_max and the solver iterations of the last relaxation."""
     return dict(
         p=f"{float(r.p):.6f}",
-        red=f"{(float(r.p) - 1) / float(params.dgamma):.3f}",
+        **{"(p-1)/dg": f"{(float(r.p) - 1) / float(params.dgamma):.3f}"},
         dry=f"{float(r.dry_fraction):.4f}",
         Xmax=f"{float(r.X_max):.3f}",
         it=int(r.iterations),
