@@ -30,7 +30,19 @@ def test_all_wet_relaxes_to_uniaxial_Ua(nu, K, G, p):
     assert np.all(np.asarray(u)[lat.fixed_vertices] == 0)
 
 
-@pytest.mark.parametrize("solver", ["lbfgs", "jaxopt-lbfgs", "optax-lbfgs"])
+@pytest.mark.parametrize(
+    "solver",
+    [
+        "lbfgs",
+        "plbfgs",
+        "plbfgs-strip",
+        "plbfgs-restart",
+        "newton",
+        "newton-tr",
+        "jaxopt-lbfgs",
+        "optax-lbfgs",
+    ],
+)
 def test_solvers_agree_after_a_flip(solver):
     lat = jc.TriangularLattice(6, 6)
     K, G, p = 1e4, 1e3, 1.0
@@ -85,6 +97,22 @@ def test_converged_start_costs_one_gradient():
     ua = analytic.uniaxial_displacement(lat, 1.0, 1e4, 1e3)
     _, info = jc.relax(lat, ua, jnp.zeros(lat.num_cells), 1.0, prm)
     assert int(info.iterations) == 0 and int(info.grad_evals) == 1 and bool(info.converged)
+
+
+@pytest.mark.parametrize("solver", ["auto", "newton"])
+def test_relax_vmaps_over_phi(solver):
+    """Under vmap (the Newton solver's host solve runs lane by lane) lanes equal single calls."""
+    lat = jc.TriangularLattice(5, 5)
+    prm = jc.Params(1e4, 1e3, 1e-3)
+    ua = analytic.uniaxial_displacement(lat, 1.0, 1e4, 1e3)
+    phis = jnp.zeros((3, lat.num_cells)).at[jnp.arange(3), jnp.array([0, 2, 4])].set(1.0)
+    batched, info = jax.vmap(lambda ph: jc.relax(lat, ua, ph, 1.0, prm, solver=solver))(phis)
+    assert bool(jnp.all(info.converged))
+    for k in range(3):
+        single, _ = jc.relax(lat, ua, phis[k], 1.0, prm, solver=solver)
+        tr_b = jc.volumetric_strain(lat, batched[k])
+        tr_s = jc.volumetric_strain(lat, single)
+        assert np.max(np.abs(tr_b - tr_s)) < 1e-8
 
 
 def test_relax_vmaps_over_K():

@@ -37,6 +37,7 @@ from . import precond
 from ._checks import require_x64
 from .energy import free_to_full, full_to_free, mechanical_energy
 from .lattice import TriangularLattice
+from .newton import element_hessians, projected_newton, trust_region_newton
 from .params import Params
 
 __all__ = [
@@ -52,7 +53,10 @@ __all__ = [
 SOLVERS = (
     "auto",
     "plbfgs",
+    "newton",
+    "newton-tr",
     "plbfgs-strip",
+    "plbfgs-restart",
     "lbfgs",
     "jaxopt-lbfgs",
     "jaxopt-ncg",
@@ -347,6 +351,93 @@ def _optax_minimize(fun, grad_fn, x0, gtol, maxiter):
 # --------------------------------------------------------------------------------------------
 
 
+def _strip_factor(lattice, x, p, params):
+    floor = precond.uniform_gradient_hessian(lattice, p, params)
+    Hc = precond.cell_gradient_hessians(lattice, free_to_full(lattice, x), params)
+    return precond.factorize(lattice, precond.strip_average(lattice, Hc, floor))
+
+
+def _restarted_plbfgs(lattice, grad_fn, x0, p, params, gtol, maxiter, chunk=300):
+    """Strip-homogenised preconditioned L-BFGS, rebuilt from the current state every ``chunk``
+    iterations (the memory is dropped at each rebuild)."""
+
+    def cond(c):
+        x, it, nge, gn, k = c
+        return (gn > gtol) & jnp.isfinite(gn) & (it < maxiter)
+
+    def body(c):
+        x, it, nge, gn, k = c
+        factor = _strip_factor(lattice, x, p, params)
+        x, info = lbfgs_minimize(
+            grad_fn,
+            x,
+            gtol,
+            jnp.minimum(chunk, maxiter - it),
+            hinv=lambda q: precond.apply_inverse(lattice, factor, q),
+        )
+        return x, it + info.iterations, nge + info.grad_evals, info.grad_norm, k + 1
+
+    g0 = grad_fn(x0)
+    c = (x0, jnp.array(0), jnp.array(1), _inf_norm(g0), jnp.array(0))
+    x, it, nge, gn, _ = lax.while_loop(cond, body, c)
+    return x, RelaxInfo(it, nge, gn, (gn <= gtol) & jnp.all(jnp.isfinite(x)))
+
+
+AUTO_SWITCH = 1000
+
+
+def _hess_blocks(lattice, params):
+    def blocks(x):
+        H_D = precond.cell_gradient_hessians(lattice, free_to_full(lattice, x), params)
+        return element_hessians(lattice, H_D)
+
+    return blocks
+
+
+def _auto(lattice, grad_fn, x0, p, params, gtol, maxiter):
+    """The default, descent first and Newton near the minimum (DESIGN.md section 3):
+
+    1. L-BFGS preconditioned by the uniform-state operator, up to ``AUTO_SWITCH`` iterations
+       (this alone converges every event of the crack-like and IP-like regimes measured);
+    2. if not converged (the shear-band regime), projected Newton with sparse direct solves
+       from the descended state, up to 50 iterations;
+    3. if Newton stalls, strip-preconditioned L-BFGS restarts for the remaining budget.
+    """
+    factor = precond.factorize(lattice, precond.uniform_gradient_hessian(lattice, p, params))
+    x, info = lbfgs_minimize(
+        grad_fn,
+        x0,
+        gtol,
+        min(AUTO_SWITCH, maxiter),
+        hinv=lambda q: precond.apply_inverse(lattice, factor, q),
+    )
+
+    def newton_then_restart(x):
+        x, it, nge, gn = projected_newton(
+            grad_fn, _hess_blocks(lattice, params), lattice, x, gtol, 50
+        )
+
+        def restart(x):
+            x2, i2 = _restarted_plbfgs(lattice, grad_fn, x, p, params, gtol, maxiter)
+            return x2, RelaxInfo(
+                it + i2.iterations, nge + i2.grad_evals, i2.grad_norm, i2.converged
+            )
+
+        done = RelaxInfo(it, nge, gn, (gn <= gtol) & jnp.all(jnp.isfinite(x)))
+        return lax.cond(done.converged, lambda x: (x, done), restart, x)
+
+    def more(x):
+        x, i2 = newton_then_restart(x)
+        return x, RelaxInfo(
+            info.iterations + i2.iterations,
+            info.grad_evals + i2.grad_evals,
+            i2.grad_norm,
+            i2.converged,
+        )
+
+    return lax.cond(info.converged | (maxiter <= AUTO_SWITCH), lambda x: (x, info), more, x)
+
+
 def relax_free(lattice, x0, phi, p, params, solver="auto", gtol=DEFAULT_GTOL, maxiter=None):
     """Pure relaxation on the free-vertex vector ``x`` ``(2 N_free,)``; returns ``(x, info)``.
 
@@ -363,7 +454,23 @@ def relax_free(lattice, x0, phi, p, params, solver="auto", gtol=DEFAULT_GTOL, ma
     grad_fn = jax.grad(fun)
     if solver == "lbfgs":
         return lbfgs_minimize(grad_fn, x0, gtol, maxiter)
-    if solver in ("auto", "plbfgs", "plbfgs-strip"):
+    if solver == "newton":
+        x, it, nge, gn = projected_newton(
+            grad_fn, _hess_blocks(lattice, params), lattice, x0, gtol, maxiter
+        )
+        return x, RelaxInfo(it, nge, gn, (gn <= gtol) & jnp.all(jnp.isfinite(x)))
+    if solver == "newton-tr":
+        H = precond.uniform_gradient_hessian(lattice, p, params)
+        factor = precond.factorize(lattice, H)
+        x, it, nge, gn = trust_region_newton(
+            grad_fn, x0, gtol, maxiter, lambda q: precond.apply_inverse(lattice, factor, q)
+        )
+        return x, RelaxInfo(it, nge, gn, (gn <= gtol) & jnp.all(jnp.isfinite(x)))
+    if solver == "plbfgs-restart":
+        return _restarted_plbfgs(lattice, grad_fn, x0, p, params, gtol, maxiter)
+    if solver == "auto":
+        return _auto(lattice, grad_fn, x0, p, params, gtol, maxiter)
+    if solver in ("plbfgs", "plbfgs-strip"):
         if solver == "plbfgs-strip":
             floor = precond.uniform_gradient_hessian(lattice, p, params)
             Hc = precond.cell_gradient_hessians(lattice, free_to_full(lattice, x0), params)
