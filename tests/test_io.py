@@ -5,7 +5,6 @@ import csv
 import hashlib
 import io
 import json
-import warnings
 
 import numpy as np
 import pytest
@@ -217,6 +216,9 @@ def test_refusals(case, finished, tmp_path):
         jio.resume_dir(regamma)
     with pytest.raises(jio.RunDirError, match="not a jaxcrack run directory"):
         jio.resume_dir(tmp_path)
+    busy = copy("busy", lambda m, d: None)
+    with jio._DirLock(busy), pytest.raises(jio.RunDirError, match="in use by another jaxcrack"):
+        jio.resume_dir(busy)  # a second process on the same directory is refused
     with pytest.raises(ValueError, match="checkpoint_every"):
         run_dir(tmp_path / "x", case, checkpoint_every=0)
     with pytest.raises(ValueError, match="keep_checkpoints"):
@@ -238,19 +240,16 @@ def test_failed_run_keeps_the_last_good_state(case, tmp_path):
     assert res.n_events == 0 and res.stop_reason == "failed"
 
 
-def test_save_run_round_trip_of_a_batch(case, tmp_path):
-    lat, prm, _, _ = case
-    gammas = np.stack([np.asarray(jc.random_gamma(s, lat, 1e-3)) for s in (1, 2)])
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        lanes = jc.simulate_batch(lat, gammas, prm, max_events=4, snapshot_every=2, progress=False)
-    for b, r in enumerate(lanes):
-        jc.save_run(r, tmp_path / f"lane{b}")
-        assert_same_result(jc.load_run(tmp_path / f"lane{b}"), r)
+def test_save_run_round_trip(case, tmp_path):
+    ref = case[3]  # any SimulationResult, e.g. one lane of simulate_batch
+    jc.save_run(ref, tmp_path / "saved")
+    assert_same_result(jc.load_run(tmp_path / "saved"), ref)
+    assert jio.read_manifest(tmp_path / "saved")["status"] == "finished"
     with pytest.raises(jio.RunDirError, match="save_run"):
-        jio.resume_dir(tmp_path / "lane0")
+        jio.resume_dir(tmp_path / "saved")
     with pytest.raises(jio.RunDirError, match="already holds"):
-        jc.save_run(lanes[0], tmp_path / "lane0")
+        jc.save_run(ref, tmp_path / "saved")
+    jc.save_run(ref, tmp_path / "saved", overwrite=True)
 
 
 def test_gamma_file_formats(tmp_path):

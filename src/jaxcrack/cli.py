@@ -356,7 +356,7 @@ class _Reporter:
             from .invasion import progress_fields
 
             self.bar.update(1)
-            self.bar.set_postfix(**progress_fields(ev.record, runner.params), refresh=False)
+            self.bar.set_postfix(progress_fields(ev.record, runner.params), refresh=False)
 
     def on_snapshot(self, snap, path):
         r = getattr(self, "last", None)

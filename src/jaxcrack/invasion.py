@@ -861,7 +861,7 @@ def _run(
                 rec = runner.last_record
                 r0 = _lane(rec, 0)
                 bar.update(int(np.sum(rec.flipped[:1])))
-                bar.set_postfix(**progress_fields(r0, params), refresh=False)
+                bar.set_postfix(progress_fields(r0, params), refresh=False)
     finally:
         if bar is not None:
             bar.close()

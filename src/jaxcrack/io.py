@@ -706,7 +706,6 @@ def _prepare_dir(path: Path, fingerprint_args, overwrite: bool) -> None:
         except RunDirError:
             m = None
         if overwrite:
-            _remove_run_files(path)
             return
         if m is None:
             raise RunDirError(f"{path} holds an unreadable {MANIFEST}; choose another --out")
@@ -779,7 +778,9 @@ def simulate_to_dir(
     Invalid input raises ``ValueError`` (a :class:`RunDirError` for the directory) before
     anything is written. Returns a :class:`RunOutcome`.
     """
+    from .disorder import check_gamma
     from .invasion import Runner, _versions
+    from .lattice import TriangularLattice
     from .relax import DEFAULT_GTOL
 
     gtol = DEFAULT_GTOL if gtol is None else gtol
@@ -798,29 +799,29 @@ def simulate_to_dir(
         start=start,
     )
     options = _options_dict(kw)
-    # Validates every input (ValueError) and relaxes the start state.
-    runner = Runner(lattice, gamma, params, **kw)
     versions = _versions()
     cadence = {
         "every_events": checkpoint_every,
         "every_seconds": checkpoint_seconds,
         "keep": keep_checkpoints,
     }
-    manifest, gamma_bytes = _new_manifest(
-        lattice,
-        params,
-        runner.gamma_b[0],
-        gamma_source,
-        options,
-        cadence,
-        versions,
-    )
-    _prepare_dir(
-        path,
-        (manifest["lattice"], manifest["params"], manifest["gamma"]["sha256"], options),
-        overwrite,
-    )
+    if isinstance(lattice, TriangularLattice):
+        gamma = check_gamma(gamma, lattice)
+        manifest, gamma_bytes = _new_manifest(
+            lattice, params, gamma, gamma_source, options, cadence, versions
+        )
+        # Refuse an occupied directory before the (slow) start relaxation.
+        _prepare_dir(
+            path,
+            (manifest["lattice"], manifest["params"], manifest["gamma"]["sha256"], options),
+            overwrite,
+        )
+    # Validates every input (ValueError) and relaxes the start state.
+    runner = Runner(lattice, gamma, params, **kw)
     path.mkdir(parents=True, exist_ok=True)
+    lock = _DirLock(path)
+    if overwrite:
+        _remove_run_files(path)
     (path / CKPT_DIR).mkdir(exist_ok=True)
     (path / SNAP_DIR).mkdir(exist_ok=True)
     manifest["label"] = label
@@ -831,7 +832,10 @@ def simulate_to_dir(
     _atomic_write(path / EVENTS_CSV, _csv_bytes(empty, runner.dp, float(params.dgamma)))
     manifest["sessions"].append({"started": _now(), "from_event": 0, "versions": versions})
     _write_manifest(path, manifest)
-    return _drive(path, manifest, runner, should_stop, callbacks or Callbacks(), resumed_from=None)
+    with lock:
+        return _drive(
+            path, manifest, runner, should_stop, callbacks or Callbacks(), resumed_from=None
+        )
 
 
 def resume_dir(
@@ -852,7 +856,6 @@ def resume_dir(
     checkpoints written with other parameters. ``checkpoint_every`` / ``checkpoint_seconds``
     change the cadence from now on. Returns a :class:`RunOutcome`.
     """
-    from .invasion import Runner, _versions
 
     path = Path(path)
     cb = callbacks or Callbacks()
@@ -889,6 +892,14 @@ def resume_dir(
         if checkpoint_seconds is not None:
             cad["every_seconds"] = checkpoint_seconds
         manifest["checkpointing"] = cad
+
+    lock = _DirLock(path)
+    with lock:
+        return _resume_locked(path, manifest, lattice, params, gamma, options, should_stop, cb)
+
+
+def _resume_locked(path, manifest, lattice, params, gamma, options, should_stop, cb):
+    from .invasion import Runner, _versions
 
     # Pick the newest checkpoint that verifies; quarantine the broken newer ones.
     (path / CKPT_DIR).mkdir(exist_ok=True)
@@ -967,6 +978,42 @@ def check_expected(path, manifest: dict, expect: dict | None) -> None:
         raise RunDirError(
             f"refusing to resume {path} with different settings (" + "; ".join(diffs) + ")"
         )
+
+
+class _DirLock:
+    """An exclusive ``flock`` on ``DIR/.lock`` for the life of a run, so that two processes
+    never write one run directory. The kernel drops it when the process dies (even by SIGKILL).
+    Where ``fcntl`` is missing (Windows) it does nothing."""
+
+    def __init__(self, path: Path):
+        self.fh = None
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover
+            return
+        fh = open(path / ".lock", "a+")
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            fh.seek(0)
+            who = fh.read().strip() or "?"
+            fh.close()
+            raise RunDirError(
+                f"{path} is in use by another jaxcrack process (pid {who}); wait for it to end"
+            ) from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(str(os.getpid()))
+        fh.flush()
+        self.fh = fh
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        if self.fh is not None:
+            self.fh.close()
+            self.fh = None
 
 
 def _remove_temp_files(path: Path) -> None:
