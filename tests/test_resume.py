@@ -2,7 +2,10 @@
 checkpoint write), resume each time, and compare with the uninterrupted run bit for bit.
 
 The subprocesses share a persistent JAX compilation cache, so each restart costs about 3 s
-instead of a fresh compile (the cached executable is the one a fresh compile gives).
+instead of a fresh compile (the cached executable is the one a fresh compile gives). The run
+uses the plain L-BFGS solver because executables with host callbacks (the default solver's
+sparse Newton polish) are never cached; the checkpoint and resume code is the same for every
+solver.
 """
 
 import os
@@ -17,9 +20,11 @@ import pytest
 import jaxcrack as jc
 from jaxcrack import io as jio
 
+# Plain L-BFGS: its compiled step has no host callback, so the persistent cache can hold it
+# (the default "auto" solver calls SciPy from the step and compiles afresh in every process).
 RUN = [
     "--nx", "6", "--ny", "6", "--seed", "3", "--stop-depth", "none", "--max-events", "30",
-    "--snapshot-every", "4", "--checkpoint-every", "2", "--quiet",
+    "--snapshot-every", "4", "--checkpoint-every", "2", "--solver", "lbfgs", "--quiet",
 ]  # fmt: skip
 
 

@@ -223,6 +223,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--ny", type=int, default=24, help="[24]")
     d.add_argument("--seed", type=int, default=0, help="[0]")
     d.add_argument("--max-events", type=int, default=2000, help="[2000]")
+    d.add_argument("--solver", default="auto", help="relaxation solver [auto]")
     d.add_argument("--formats", default="png,pdf", help="[png,pdf]")
     d.add_argument("--movie", action="store_true", help="also an animated GIF of the snapshots")
     _add_output_options(d)
@@ -724,6 +725,7 @@ def cmd_demo(args) -> int:
         ny=args.ny,
         seed=args.seed,
         max_events=args.max_events,
+        solver=args.solver,
         stop_depth=0.5,
         K=1e4,
         G=1e3,

@@ -426,7 +426,7 @@ def _common_limits(result, scale):
     return lo - 0.3, hi + 0.3
 
 
-def _frame_figures(result, scale, dpi):
+def _frame_figures(result, scale):
     """Yield one rendered snapshot figure per snapshot, all with the same size and limits."""
     lo, hi = _common_limits(result, scale)
     for s in result.snapshots:
@@ -444,7 +444,7 @@ def save_snapshot_frames(result, folder, *, scale: float = 5.0, dpi: int = 120) 
     folder = Path(os.fspath(folder))
     folder.mkdir(parents=True, exist_ok=True)
     paths = []
-    for i, (_, fig) in enumerate(_frame_figures(result, scale, dpi)):
+    for i, (_, fig) in enumerate(_frame_figures(result, scale)):
         path = folder / f"frame-{i:04d}.png"
         fig.savefig(path, format="png", dpi=dpi)
         paths.append(path)
@@ -463,7 +463,7 @@ def save_snapshot_movie(
     path = Path(os.fspath(path))
     path.parent.mkdir(parents=True, exist_ok=True)
     frames = []
-    for _, fig in _frame_figures(result, scale, dpi):
+    for _, fig in _frame_figures(result, scale):
         buf = _io.BytesIO()
         fig.savefig(buf, format="png", dpi=dpi)
         buf.seek(0)
