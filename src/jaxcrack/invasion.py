@@ -15,6 +15,11 @@ dry interface cell is a dry cell sharing an edge with a wet cell. A wet one is u
 The step is a pure function of an immutable :class:`InvasionState`; ``phi`` is a float mask so
 nothing retraces as cells flip. :func:`simulate_batch` vmaps the same step over lanes, which run
 in lockstep; each lane stops on its own condition and then idles.
+
+:class:`Runner` is the host-side driver behind both: it validates the inputs, calls the step
+once per event and keeps the event table. Between two calls the run sits at an event boundary,
+where a caller may stop, write the new events, or save a :class:`ResumePoint` and continue later
+bit for bit (:mod:`jaxcrack.io` builds crash-safe run directories on it).
 """
 
 from __future__ import annotations
