@@ -80,6 +80,7 @@ FIG2 = dict(nx=80, ny=80, K=1e5, G=2e4, dgamma=1e-3, stop_depth=0.5)
 SEED = 0
 SLOW_SOLVERS = ("jaxopt-ncg", "jaxopt-lbfgs")
 S4_SOLVERS = ("auto", "lbfgs", "jaxopt-lbfgs")
+REFERENCE_SOLVER = "auto"
 
 # Per-solver columns of a relaxation scenario (S1-S3); tests/test_bench.py checks them.
 SOLVER_COLUMNS = (
@@ -96,6 +97,8 @@ SOLVER_COLUMNS = (
     "converged_fraction",
     "accuracy_max_dtrU",
     "accuracy_median_dtrU",
+    "accuracy_max_dtrU_stiff",
+    "flat_cells_max",
     "dE_max",
     "error",
 )
@@ -153,7 +156,25 @@ def machine_info():
         backend=jax.default_backend(),
         devices=[str(d) for d in jax.devices()],
         x64=bool(jax.config.read("jax_enable_x64")),
+        git=git_info(),
     )
+
+
+def git_info():
+    """Commit and the number of modified/untracked files under src/ (None without git)."""
+    import subprocess
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    try:
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "src"], cwd=root, capture_output=True, text=True
+        ).stdout.splitlines()
+    except OSError:
+        return None
+    return dict(commit=head or None, src_changes=len(dirty))
 
 
 # ------------------------------------------------------------------------------------------
@@ -208,10 +229,10 @@ _trU_jit = jax.jit(jc.volumetric_strain, static_argnums=0)
 # ------------------------------------------------------------------------------------------
 
 
-def reference(lat, params, gamma, n_events, gtol, maxiter):
-    """Reference run and the per-event warm starts / reference relaxations."""
+def reference(lat, params, gamma, n_events, gtol, maxiter, solver="auto"):
+    """Reference run and the per-event warm starts / reference relaxations (``solver``)."""
     nu = params.nu
-    log(f"  reference trajectory: simulate(solver='auto', gtol={gtol:g}, {n_events} events)")
+    log(f"  reference trajectory: simulate(solver={solver!r}, gtol={gtol:g}, {n_events} events)")
     t0 = time.perf_counter()
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always", RuntimeWarning)
@@ -221,7 +242,7 @@ def reference(lat, params, gamma, n_events, gtol, maxiter):
             params,
             max_events=n_events,
             snapshot_every=1,
-            solver="auto",
+            solver=solver,
             gtol=gtol,
             maxiter=maxiter,
             progress=False,
@@ -235,7 +256,7 @@ def reference(lat, params, gamma, n_events, gtol, maxiter):
     p0 = res.onset_index * float(params.dp)
     u_init = analytic.uniaxial_displacement(lat, p0, params.K, params.G, params.nu)
     u_init, _ = jc.relax(
-        lat, u_init, np.zeros(lat.num_cells), p0, params, solver="auto", gtol=gtol, maxiter=maxiter
+        lat, u_init, np.zeros(lat.num_cells), p0, params, solver=solver, gtol=gtol, maxiter=maxiter
     )
     prev_u, prev_p, prev_phi = np.asarray(u_init), p0, np.zeros(lat.num_cells)
     warm = []
@@ -254,7 +275,7 @@ def reference(lat, params, gamma, n_events, gtol, maxiter):
 
     # Reference relaxations, 100x tighter.
     rgtol = gtol / 100.0
-    log(f"  reference relaxations: auto at gtol/100 = {rgtol:g} for {n} warm starts")
+    log(f"  reference relaxations: {solver} at gtol/100 = {rgtol:g} for {n} warm starts")
     t1 = time.perf_counter()
     ref_trU, ref_E, ref_info = [], [], []
     for k, wk in enumerate(warm):
@@ -265,13 +286,13 @@ def reference(lat, params, gamma, n_events, gtol, maxiter):
                 wk["phi"],
                 wk["p"],
                 params,
-                solver="auto",
+                solver=solver,
                 gtol=rgtol,
                 maxiter=maxiter,
             )
         )
         d = info_np(info)
-        d["solver"] = "auto"
+        d["solver"] = solver
         if not d["converged"]:
             u2, info2 = block(
                 jc.relax(
@@ -288,7 +309,9 @@ def reference(lat, params, gamma, n_events, gtol, maxiter):
             d2 = info_np(info2)
             if d2["grad_norm"] < d["grad_norm"] or d2["converged"]:
                 u = u2
-                d = dict(d2, solver="auto+lbfgs", grad_evals=d["grad_evals"] + d2["grad_evals"])
+                d = dict(
+                    d2, solver=f"{solver}+lbfgs", grad_evals=d["grad_evals"] + d2["grad_evals"]
+                )
         ref_info.append(d)
         ref_trU.append(np.asarray(_trU_jit(lat, u)))
         ref_E.append(float(_energy_jit(lat, u, jnp.asarray(wk["phi"]), wk["p"], params)))
@@ -297,7 +320,7 @@ def reference(lat, params, gamma, n_events, gtol, maxiter):
     t_ref = time.perf_counter() - t1
     gn = [d["grad_norm"] for d in ref_info]
     summary = dict(
-        solver="auto",
+        solver=solver,
         gtol=gtol,
         ref_gtol=rgtol,
         events=n,
@@ -359,11 +382,17 @@ def bench_solver(lat, params, solver, warm, ref_trU, ref_E, idx, gtol, maxiter, 
             compile_s = max(t_first - dt, 0.0)
         d = info_np(info)
         trU = np.asarray(_trU_jit(lat, u))
+        # Dry cells expanded past 1/b (in both states) have zero energy: their tr U is not
+        # determined by the minimum (a zero-stiffness mode), so report the rest separately.
+        flat = (warm[k]["phi"] > 0.5) & (trU > 1 / params.b) & (ref_trU[k] > 1 / params.b)
+        dtr = np.abs(trU - ref_trU[k])
         E = float(_energy_jit(lat, u, jnp.asarray(warm[k]["phi"]), warm[k]["p"], params))
         d.update(
             event=int(k),
             wall_s=dt,
-            dtrU=float(np.max(np.abs(trU - ref_trU[k]))),
+            dtrU=float(np.max(dtr)),
+            dtrU_stiff=float(np.max(dtr[~flat])) if np.any(~flat) else 0.0,
+            flat_cells=int(np.sum(flat)),
             dE=E - ref_E[k],
         )
         rows.append(d)
@@ -392,16 +421,17 @@ def summarize(rows, compile_s, subset_note, truncated):
         converged_fraction=float(np.mean([r["converged"] for r in rows])) if rows else None,
         accuracy_max_dtrU=finite_or_none(np.max(acc)) if acc else None,
         accuracy_median_dtrU=stat(acc, np.median),
+        accuracy_max_dtrU_stiff=finite_or_none(np.max([r["dtrU_stiff"] for r in rows]))
+        if rows
+        else None,
+        flat_cells_max=int(max(r["flat_cells"] for r in rows)) if rows else None,
         dE_max=finite_or_none(np.max(np.abs([r["dE"] for r in rows]))) if rows else None,
         error=None,
     )
 
 
 def default_solver_name(results, warm_info):
-    """The benchmarked solver that reproduces ``"auto"`` on event 0 exactly, if any."""
-    names = getattr(relax_mod, "AUTO_SOLVER", None)
-    if isinstance(names, str) and names in results:
-        return names
+    """The benchmarked solver that reproduces the default solver on event 0 exactly, if any."""
     for name, r in results.items():
         rows = r.get("per_event") or []
         if rows and rows[0]["event"] == 0 and warm_info is not None:
@@ -445,6 +475,8 @@ def ratios(results, default, baseline="jaxopt-lbfgs"):
         wall_speedup_of_sums=sum(r["wall_s"] for r in rb) / sum(r["wall_s"] for r in ra),
         accuracy_default=float(max(r["dtrU"] for r in ra)),
         accuracy_baseline=float(max(r["dtrU"] for r in rb)),
+        accuracy_stiff_default=float(max(r.get("dtrU_stiff", np.nan) for r in ra)),
+        accuracy_stiff_baseline=float(max(r.get("dtrU_stiff", np.nan) for r in rb)),
         converged_default=float(np.mean([r["converged"] for r in ra])),
         converged_baseline=float(np.mean([r["converged"] for r in rb])),
         target_evals_met=bool(ge_b and ge_a / ge_b <= 0.1),
@@ -457,11 +489,13 @@ def run_relax_scenario(name, cfg, args, solvers):
     lat, params, gamma = make_problem(cfg)
     n = args.events if args.events else cfg["events"]
     out = dict(config=dict(cfg, events=n, seed=SEED), loadavg_start=loadavg())
-    ref, warm, ref_trU, ref_E = reference(lat, params, gamma, n, args.gtol, args.maxiter)
+    ref, warm, ref_trU, ref_E = reference(
+        lat, params, gamma, n, args.gtol, args.maxiter, args.reference_solver
+    )
     out["reference"] = ref
     log(f"  reference: {ref['events']} events, {ref['wall_s']:.1f} s")
     n = ref["events"]
-    # "auto" on event 0 at the benchmark gtol, to identify the default solver's row.
+    # The default (reference) solver on event 0: which rows reproduce it there exactly.
     _, info0 = block(
         jc.relax(
             lat,
@@ -469,13 +503,18 @@ def run_relax_scenario(name, cfg, args, solvers):
             warm[0]["phi"],
             warm[0]["p"],
             params,
-            solver="auto",
+            solver=args.reference_solver,
             gtol=args.gtol,
             maxiter=args.maxiter,
         )
     )
     auto0 = info_np(info0)
     results = {}
+    # The default solver always gets its own row (it may be a composite that matches another
+    # solver only on some events); it runs first.
+    default = args.reference_solver
+    if default not in solvers and not args.no_default_row:
+        solvers = [default] + list(solvers)
     for s in solvers:
         slow = s in args.slow_solvers
         idx = even_subset(n, args.max_events_slow) if slow else list(range(n))
@@ -508,23 +547,11 @@ def run_relax_scenario(name, cfg, args, solvers):
             f"conv {r['converged_fraction']:.3f}, acc {r['accuracy_max_dtrU']}, "
             f"compile {comp:.1f} s, total {r['bench_wall_s']:.1f} s"
         )
-    default = default_solver_name(results, auto0)
-    if default is None and "auto" not in results:
-        log("  no benchmarked solver reproduces 'auto': benchmarking 'auto' itself")
-        rows, comp, trunc = bench_solver(
-            lat,
-            params,
-            "auto",
-            warm,
-            ref_trU,
-            ref_E,
-            list(range(n)),
-            args.gtol,
-            args.maxiter,
-            args.solver_budget,
-        )
-        results["auto"] = dict(summarize(rows, comp, "all", trunc), per_event=rows)
-        default = "auto"
+    out["default_event0_matches"] = [
+        n_ for n_ in results if n_ != default and default_solver_name({n_: results[n_]}, auto0)
+    ]
+    if default not in results:
+        default = default_solver_name(results, auto0)
     out["default_solver"] = default
     out["solvers"] = results
     out["ratios_vs_jaxopt_lbfgs"] = ratios(results, default) if default else None
@@ -732,7 +759,12 @@ def fig2(args):
         cfg.update(nx=12, ny=12)
     log(f"[fig2] {cfg} load={loadavg()}")
     lat, params, gamma = make_problem(cfg)
-    kw = dict(stop_depth=cfg["stop_depth"], solver="auto", gtol=args.gtol, maxiter=args.maxiter)
+    kw = dict(
+        stop_depth=cfg["stop_depth"],
+        solver=args.reference_solver,
+        gtol=args.gtol,
+        maxiter=args.maxiter,
+    )
     t0 = time.perf_counter()
     Runner = getattr(jc.invasion, "Runner", None)
     capped = False
@@ -761,7 +793,7 @@ def fig2(args):
     ev = res.events
     conv = np.asarray(ev.converged) & np.asarray(ev.p_steps_converged)
     out = dict(
-        config=dict(cfg, seed=SEED, solver="auto", gtol=args.gtol),
+        config=dict(cfg, seed=SEED, solver=args.reference_solver, gtol=args.gtol),
         wall_s=wall,
         wall_min=wall / 60,
         events=res.n_events,
@@ -804,7 +836,8 @@ def markdown(res):
     L.append(
         f"Machine: {m['cpu']}, {m['cores']} cores, load average {m['loadavg_start']} at start, "
         f"{res.get('loadavg_end')} at end; jax {m['jax']}, jaxlib {m['jaxlib']}, backend "
-        f"{m['backend']}, devices {m['devices']}. gtol = {res['gtol']:g}, maxiter = "
+        f"{m['backend']}, devices {m['devices']}, git {m.get('git')}. "
+        f"gtol = {res['gtol']:g}, maxiter = "
         f"{res['maxiter']}. Command: `{res['command']}`"
     )
     L.append("")
@@ -818,7 +851,8 @@ def markdown(res):
             )
             L.append("")
             L.append(
-                f"Reference trajectory (auto): {ref['wall_s']:.1f} s for {ref['events']} events "
+                f"Reference trajectory ({ref['solver']}): {ref['wall_s']:.1f} s for "
+                f"{ref['events']} events "
                 f"(compile included), p from {fm(ref['p_first'], '.6f')} to "
                 f"{fm(ref['p_last'], '.6f')}, converged fraction "
                 f"{fm(ref['trajectory_converged_fraction'])}. Reference relaxations at "
@@ -836,13 +870,13 @@ def markdown(res):
             L.append(
                 "| solver | events | grad evals/event median (mean) | wall ms/event median "
                 "(mean) | compile s | max\\|grad\\| median / max | converged | "
-                "max\\|dtrU\\| | max\\|dE\\| |"
+                "max\\|dtrU\\| | max\\|dtrU\\| stiff cells | max\\|dE\\| |"
             )
-            L.append("|---|---|---|---|---|---|---|---|---|")
+            L.append("|---|---|---|---|---|---|---|---|---|---|")
             for s, r in sc["solvers"].items():
                 mark = " (default)" if s == sc.get("default_solver") else ""
                 if r.get("error"):
-                    L.append(f"| {s}{mark} | error: {r['error'][:80]} |||||||")
+                    L.append(f"| {s}{mark} | error: {r['error'][:80]} ||||||||")
                     continue
                 L.append(
                     f"| {s}{mark} | {r['events_run']} ({r['subset']}) | "
@@ -851,7 +885,7 @@ def markdown(res):
                     f"{fm(r['compile_s'], '.1f')} | "
                     f"{fm(r['grad_norm_median'], '.1e')} / {fm(r['grad_norm_max'], '.1e')} | "
                     f"{fm(r['converged_fraction'], '.3f')} | {fm(r['accuracy_max_dtrU'], '.1e')} | "
-                    f"{fm(r['dE_max'], '.1e')} |"
+                    f"{fm(r.get('accuracy_max_dtrU_stiff'), '.1e')} | {fm(r['dE_max'], '.1e')} |"
                 )
             q = sc.get("ratios_vs_jaxopt_lbfgs")
             if q:
@@ -864,8 +898,10 @@ def markdown(res):
                     f"{fm(q['target_evals_met'])}); median wall {q['wall_ms_median_default']:.3g} "
                     f"vs {q['wall_ms_median_baseline']:.3g} ms (speedup {fm(q['wall_speedup'])}, "
                     f"of sums {fm(q['wall_speedup_of_sums'])}; target >= 5: "
-                    f"{fm(q['target_wall_met'])}); accuracy {q['accuracy_default']:.1e} vs "
-                    f"{q['accuracy_baseline']:.1e}."
+                    f"{fm(q['target_wall_met'])}); accuracy max|dtrU| {q['accuracy_default']:.1e} "
+                    f"vs {q['accuracy_baseline']:.1e} (stiff cells "
+                    f"{fm(q['accuracy_stiff_default'], '.1e')} vs "
+                    f"{fm(q['accuracy_stiff_baseline'], '.1e')})."
                 )
             L.append("")
         elif "solvers" in sc:
@@ -921,7 +957,7 @@ def markdown(res):
         L.append("")
         L.append(
             f"{c['nx']}x{c['ny']}, K={c['K']:g}, G={c['G']:g}, dgamma={c['dgamma']:g}, stop_depth "
-            f"{c['stop_depth']}, solver auto, seed {c['seed']}: **{f['events']} events in "
+            f"{c['stop_depth']}, solver {c['solver']}, seed {c['seed']}: **{f['events']} events in "
             f"{f['wall_s']:.0f} s ({f['wall_min']:.1f} min, compile included)**, stop reason "
             f"{f['stop_reason']}, X_max {fm(f['X_max_final'])}, converged fraction "
             f"{fm(f['converged_fraction'], '.4f')}, mean grad evals/event incl. pressure steps "
@@ -963,6 +999,17 @@ def main(argv=None):
         default=",".join(solvers_all),
         help="solvers for S1-S3 (default: jaxcrack.relax.SOLVERS less 'auto')",
     )
+    ap.add_argument(
+        "--reference-solver",
+        default=REFERENCE_SOLVER,
+        help="the default solver: reference trajectory, reference relaxations, the default row "
+        "and the Fig. 2 run (default 'auto'; the tests use a cheaper-to-compile one)",
+    )
+    ap.add_argument(
+        "--no-default-row",
+        action="store_true",
+        help="do not add a row for the default solver when --solvers leaves it out",
+    )
     ap.add_argument("--s4-solvers", default=",".join(S4_SOLVERS), help="solvers for S4")
     ap.add_argument("--events", type=int, default=None, help="override every scenario's events")
     ap.add_argument("--gtol", type=float, default=relax_mod.DEFAULT_GTOL)
@@ -989,7 +1036,11 @@ def main(argv=None):
     args.solvers = csv(args.solvers)
     args.s4_solvers = csv(args.s4_solvers)
     args.slow_solvers = csv(args.slow_solvers)
-    unknown = [s for s in args.solvers + args.s4_solvers if s not in relax_mod.SOLVERS]
+    unknown = [
+        s
+        for s in args.solvers + args.s4_solvers + [args.reference_solver]
+        if s not in relax_mod.SOLVERS
+    ]
     if unknown:
         ap.error(f"unknown solvers {unknown}; available {list(relax_mod.SOLVERS)}")
     scen = csv(args.scenarios)

@@ -27,9 +27,21 @@ SOLVER_COLUMNS = (
     "converged_fraction",
     "accuracy_max_dtrU",
     "accuracy_median_dtrU",
+    "accuracy_max_dtrU_stiff",
+    "flat_cells_max",
     "dE_max",
 )
-PER_EVENT = ("event", "iterations", "grad_evals", "grad_norm", "converged", "wall_s", "dtrU")
+PER_EVENT = (
+    "event",
+    "iterations",
+    "grad_evals",
+    "grad_norm",
+    "converged",
+    "wall_s",
+    "dtrU",
+    "dtrU_stiff",
+    "flat_cells",
+)
 REFERENCE = (
     "events",
     "ref_gtol",
