@@ -244,32 +244,40 @@ def lbfgs_minimize(
         return (gn > gtol) & jnp.isfinite(gn) & (s.it < maxiter) & ~s.stalled
 
     def body(s):
+        # With no stored pairs the two-loop recursion already returns the preconditioned
+        # steepest-descent direction; it is recomputed only if the quasi-Newton direction is not
+        # a descent direction (rare; lax.cond skips the extra preconditioner solve otherwise).
         d = _two_loop(s.g, s.S, s.Y, s.rho, s.count, memory, hinv)
         dphi0 = jnp.vdot(s.g, d)
         gn = _inf_norm(s.g)
-        if hinv is None:
-            sd = -s.g * (first_step / jnp.where(gn > 0, gn, 1.0))
-        else:
-            sd = -hinv(s.g)
+
+        def steepest(g):
+            if hinv is None:
+                return -g * (first_step / jnp.where(gn > 0, gn, 1.0))
+            return -hinv(g)
+
         fresh = (s.count == 0) | ~(dphi0 < 0) | ~jnp.isfinite(dphi0)
-        d = jnp.where(fresh, sd, d)
-        dphi0 = jnp.where(fresh, jnp.vdot(s.g, sd), dphi0)
+        if hinv is None:
+            d = jnp.where(fresh, steepest(s.g), d)
+        else:
+            d = lax.cond(~(dphi0 < 0) | ~jnp.isfinite(dphi0), steepest, lambda g: d, s.g)
+        dphi0 = jnp.vdot(s.g, d)
         a, g_new, nev, ok = _line_search(grad_fn, s.x, d, dphi0, jnp.ones((), s.x.dtype))
         step = a * d
         y = g_new - s.g
         sy = jnp.vdot(step, y)
         good = ok & (sy > 1e-14 * jnp.sqrt(jnp.vdot(step, step) * jnp.vdot(y, y)))
         slot = s.count % memory
-        S = jnp.where(good, s.S.at[slot].set(step), s.S)
-        Y = jnp.where(good, s.Y.at[slot].set(y), s.Y)
-        rho = jnp.where(good, s.rho.at[slot].set(1.0 / jnp.where(sy != 0, sy, 1.0)), s.rho)
+        # Only one history row changes; a pair with rho = 0 is ignored by the recursion, so a
+        # reset clears rho and the counter instead of copying the whole (m, n) history.
+        S = s.S.at[slot].set(jnp.where(good, step, s.S[slot]))
+        Y = s.Y.at[slot].set(jnp.where(good, y, s.Y[slot]))
+        rho = s.rho.at[slot].set(jnp.where(good, 1.0 / jnp.where(sy != 0, sy, 1.0), s.rho[slot]))
         moved = a > 0
         # A failed search from a fresh (steepest-descent) start cannot make progress: stop and
         # report non-convergence rather than spin until maxiter.
         reset = ~ok
         count = jnp.where(good, s.count + 1, jnp.where(reset, 0, s.count))
-        S = jnp.where(reset, jnp.zeros_like(S), S)
-        Y = jnp.where(reset, jnp.zeros_like(Y), Y)
         rho = jnp.where(reset, jnp.zeros_like(rho), rho)
         return _LBFGSState(
             x=jnp.where(moved, s.x + step, s.x),
