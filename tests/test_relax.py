@@ -144,3 +144,20 @@ def test_bad_solver_options():
         jc.relax(lat, u[:-1], phi, 1.0, prm)
     with pytest.raises(ValueError, match="phi"):
         jc.relax(lat, u, phi[:-1], 1.0, prm)
+
+
+def test_grad_through_relax_matches_finite_differences():
+    """relax is differentiable in K and p (implicit function theorem at the minimum)."""
+    lat = jc.TriangularLattice(5, 5)
+    phi = jnp.zeros(lat.num_cells).at[jnp.array([0, 1])].set(1.0)
+    ua = analytic.uniaxial_displacement(lat, 1.0, 1e4, 1e3)
+
+    def wet_trace(K, p):
+        u, _ = jc.relax(lat, ua, phi, p, jc.Params(K, 1e3, 1e-3), gtol=1e-12)
+        return jnp.sum(jnp.where(phi == 0, jc.volumetric_strain(lat, u), 0.0))
+
+    dK, dp = jax.grad(wet_trace, argnums=(0, 1))(1e4, 1.0)
+    hK, hp = 10.0, 1e-4
+    fdK = (wet_trace(1e4 + hK, 1.0) - wet_trace(1e4 - hK, 1.0)) / (2 * hK)
+    fdp = (wet_trace(1e4, 1.0 + hp) - wet_trace(1e4, 1.0 - hp)) / (2 * hp)
+    assert np.isclose(dK, fdK, rtol=1e-5) and np.isclose(dp, fdp, rtol=1e-5)

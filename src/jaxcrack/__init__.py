@@ -7,7 +7,7 @@ processes", Phys. Rev. E 87, 052805 (2013). float64 is required: call
 
 __version__ = "0.1.0"
 
-from . import analytic, observables
+from . import analytic, observables, sensitivity
 from .disorder import random_gamma
 from .energy import energy, margins, mechanical_energy, strain, volumetric_strain
 from .invasion import (
@@ -29,6 +29,7 @@ __all__ = [
     "__version__",
     "analytic",
     "observables",
+    "sensitivity",
     "TriangularLattice",
     "Params",
     "random_gamma",

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from .lattice import TriangularLattice
 
@@ -89,17 +90,19 @@ def onset_pressure(K, G, dgamma=None, nu=2.0, *, gamma_min=None, iterations=60):
     def drive(p):
         return p * (1.0 + U_a(p, K, G, nu)) - gamma_min
 
-    lo = jnp.zeros_like(p_hi)
-    hi = p_hi
-    p = jnp.minimum(gamma_min, 0.5 * p_hi)
-    for _ in range(iterations):
+    def newton_or_bisect(_, c):
+        p, lo, hi = c
         f = drive(p)
         lo = jnp.where(f < 0, p, lo)
         hi = jnp.where(f >= 0, p, hi)
         dfdp = 1.0 + U_a(p, K, G, nu) * (1.0 + 1.0 / nu)
         newton = p - f / jnp.where(dfdp > 0, dfdp, 1.0)
         inside = (newton > lo) & (newton < hi) & (dfdp > 0)
-        p = jnp.where(inside, newton, 0.5 * (lo + hi))
+        return jnp.where(inside, newton, 0.5 * (lo + hi)), lo, hi
+
+    # A fori_loop, not an unrolled Python loop: the unrolled form takes ~10 s to compile under vmap.
+    p0 = jnp.minimum(gamma_min, 0.5 * p_hi)
+    p, _, _ = lax.fori_loop(0, iterations, newton_or_bisect, (p0, jnp.zeros_like(p_hi), p_hi))
     return jnp.where(ok, p, jnp.nan)
 
 

@@ -540,6 +540,8 @@ def relax(
       ``(u, info)``: relaxed ``(N, 2)`` displacements and :class:`RelaxInfo`.
 
     Jit- and vmap-compatible; the function itself is jitted with the lattice and options static.
+    Differentiable in ``p``, ``params.K`` and ``params.G`` through the implicit function theorem
+    (:func:`jaxcrack.sensitivity.implicit_displacements`); ``u0`` and ``phi`` get no derivative.
     """
     require_x64()
     check_solver_options(solver, gtol, maxiter)
@@ -549,4 +551,11 @@ def relax(
     phi = jnp.asarray(phi, dtype=jnp.float64)
     if phi.shape[-1:] != (lattice.num_cells,):
         raise ValueError(f"phi must have shape ({lattice.num_cells},), got {phi.shape}")
-    return _relax_jit(lattice, u0, phi, p, params, solver, float(gtol), maxiter)
+    # The solver loop is not differentiated; derivatives with respect to p, K and G come from
+    # the implicit function theorem at the minimum (jaxcrack.sensitivity), so jax.grad and
+    # jax.jacfwd of functions of the relaxed state work.
+    sg = lax.stop_gradient
+    u, info = _relax_jit(lattice, sg(u0), sg(phi), sg(p), sg(params), solver, float(gtol), maxiter)
+    from .sensitivity import implicit_displacements  # local: sensitivity imports this module
+
+    return implicit_displacements(lattice, u, phi, p, params), info
