@@ -636,6 +636,7 @@ class Runner:
         self.snapshots = [[] for _ in range(self.B)]
         self.stop_override = [None] * self.B
         self.last_record = None
+        self.warn_stacklevel = 2  # non-convergence warnings point at the caller of step()
         if resume is None:
             n0 = self.onset_index
             states = [
@@ -731,7 +732,9 @@ class Runner:
                 cols[name].append(getattr(r, name))
             k = self.n_events(b)
             if not _converged(r):
-                warnings.warn(self._nonconv_msg(b, k - 1, r), RuntimeWarning, stacklevel=2)
+                warnings.warn(
+                    self._nonconv_msg(b, k - 1, r), RuntimeWarning, stacklevel=self.warn_stacklevel
+                )
                 if self.on_nonconvergence == "stop":
                     self.stop_override[b] = "nonconverged"
             snap = None
@@ -853,6 +856,7 @@ def _run(
         on_nonconvergence=on_nonconvergence,
         start=start,
     )
+    runner.warn_stacklevel = 4  # step -> _run -> simulate -> the user's call
     show = sys.stderr.isatty() if progress is None else bool(progress)
     bar = None
     if show:
