@@ -245,8 +245,10 @@ def projected_newton(grad_fn, hess_blocks, lattice, x0, gtol, maxiter, *, ridge=
     Each iteration assembles the element Hessians of ``f~_e`` projected onto their positive
     semi-definite part (``hess_blocks(x) -> (M, 6, 6)``), solves the sparse SPD system exactly on
     the host, and searches along the Newton direction with the curvature test of
-    :func:`jaxcrack.relax._line_search`. Where the energy is convex the projection changes
-    nothing and convergence is quadratic; where it is not (shear bands), the direction is still
+    :func:`jaxcrack.relax._line_search`; a step is taken only if ``J~`` decreases along it
+    (measured from gradients by Simpson's rule). If no step is taken the iteration stops.
+    Where the energy is convex the projection changes nothing and convergence is quadratic;
+    where it is not (shear bands), the direction is still
     a descent direction. The relative ``ridge`` regularises the zero-stiffness directions of
     expanded dry cells, where the gradient vanishes too.
 
@@ -271,7 +273,13 @@ def projected_newton(grad_fn, hess_blocks, lattice, x0, gtol, maxiter, *, ridge=
         d = jnp.where(bad, -c.g, d)
         dphi0 = jnp.where(bad, -jnp.vdot(c.g, c.g), dphi0)
         a, g_new, nev, ok = _line_search(grad_fn, c.x, d, dphi0, jnp.ones((), c.x.dtype))
-        moved = a > 0
+        # The curvature test alone also accepts a stationary point past a barrier (a maximum
+        # along the line), which long Newton steps can reach where J~ is not convex. Require a
+        # decrease of J~, measured from gradients (Simpson's rule on phi'), as in newton-tr.
+        g_mid = grad_fn(c.x + 0.5 * a * d)
+        drop = a * (dphi0 + 4.0 * jnp.vdot(g_mid, d) + jnp.vdot(g_new, d)) / 6.0
+        moved = (a > 0) & (drop < 0) & jnp.all(jnp.isfinite(g_new))
+        nev = nev + 1
         return _PN(
             x=jnp.where(moved, c.x + a * d, c.x),
             g=jnp.where(moved, g_new, c.g),

@@ -427,15 +427,24 @@ def _auto(lattice, grad_fn, x0, p, params, gtol, maxiter):
 
         def restart(x):
             x2, i2 = _restarted_plbfgs(lattice, grad_fn, x, p, params, gtol, maxiter)
-            return x2, RelaxInfo(
-                it + i2.iterations, nge + i2.grad_evals, i2.grad_norm, i2.converged
+            # Where no phase converges (e.g. K = G = 1e3 on 40x40, where every solver measured
+            # drifts along zero-stiffness modes), return the state with the smaller gradient.
+            better = i2.grad_norm < gn
+            return jnp.where(better, x2, x), RelaxInfo(
+                it + i2.iterations,
+                nge + i2.grad_evals,
+                jnp.minimum(i2.grad_norm, gn),
+                i2.converged,
             )
 
         done = RelaxInfo(it, nge, gn, (gn <= gtol) & jnp.all(jnp.isfinite(x)))
         return lax.cond(done.converged, lambda x: (x, done), restart, x)
 
     def more(x):
-        x, i2 = newton_then_restart(x)
+        x2, i2 = newton_then_restart(x)
+        better = i2.grad_norm < info.grad_norm
+        x = jnp.where(better, x2, x)
+        i2 = i2._replace(grad_norm=jnp.minimum(i2.grad_norm, info.grad_norm))
         return x, RelaxInfo(
             info.iterations + i2.iterations,
             info.grad_evals + i2.grad_evals,
