@@ -5,6 +5,8 @@
 #     text_representation:
 #       extension: .py
 #       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.7
 #   kernelspec:
 #     display_name: Python 3
 #     language: python
@@ -184,6 +186,47 @@ with tempfile.TemporaryDirectory() as tmp:
     print(sorted(str(p.relative_to(run_dir)) for p in run_dir.rglob("*") if p.is_file()))
     with np.load(next((run_dir / "checkpoints").glob("*.npz"))) as z:
         print("checkpoint arrays:", ", ".join(z.files[:12]), "...")
+
+# %% [markdown]
+# ## 7. Sensitivity in K and G
+#
+# A flip sequence is piecewise constant in `K` and `G`, so `jaxcrack.sensitivity`
+# differentiates the continuous quantities instead. Here it differentiates the pressure of the
+# next event from a quiet all-wet state just below the onset. The result should equal the
+# implicit-function derivative of the analytic onset pressure (eq. air invasion condition)
+# for the smallest surface `gamma`. `vmap` maps the same derivative over several values of `K`.
+
+# %%
+import jax.numpy as jnp
+
+from jaxcrack import sensitivity
+
+crack = results["crack-like"]
+K0, G0 = crack.params.K, crack.params.G
+gam = jnp.asarray(crack.gamma)
+p_quiet = (
+    float(jc.analytic.onset_pressure(K0, G0, gamma_min=float(gam[lat.top_cells].min()))) - 1e-3
+)
+u_quiet = jc.analytic.uniaxial_displacement(lat, p_quiet, K0, G0)
+phi0 = jnp.zeros(lat.num_cells)
+
+
+def next_p(K):
+    pr = jc.Params(K, G0, crack.params.dgamma)
+    return sensitivity.next_event_pressure(lat, u_quiet, phi0, p_quiet, gam, pr).p
+
+
+g_min = float(gam[lat.top_cells].min())
+print("dp_next/dK  (relaxed lattice):", float(jax.grad(next_p)(K0)))
+print(
+    "dp_onset/dK (closed form):    ",
+    float(jax.grad(lambda K: sensitivity.onset_pressure(K, G0, gamma_min=g_min))(K0)),
+)
+Ks = jnp.array([0.5, 1.0, 2.0]) * K0
+print(
+    "dp_onset/dK over K (vmap):",
+    jax.vmap(jax.grad(lambda K: sensitivity.onset_pressure(K, G0, gamma_min=g_min)))(Ks),
+)
 
 # %% [markdown]
 # Next steps: `jaxcrack demo --out demo_out` runs the README's demo (24 x 24) from the shell,
