@@ -804,29 +804,10 @@ def _drive(p, K, G, gamma_min, nu):
     return p * (1.0 + analytic.U_a(p, K, G, nu)) - gamma_min
 
 
-def _onset_value(K, G, gamma_min, nu, iterations=60):
-    """The value of :func:`jaxcrack.analytic.onset_pressure`: the same safeguarded Newton
-    iteration (bisection fallback) on the increasing branch, written as a ``lax.fori_loop``.
-
-    (The unrolled Python loop of the analytic version compiles slowly under ``vmap``: XLA's
-    algebraic simplifier loops on it, ~13 s for a batch of 9 on 2 cores.)
-    """
-    p_hi = 0.5 * (nu + 1.0) * (K + G) * (nu / (nu + 1.0)) ** nu  # peak of the drive
-    ok = analytic.max_invasion_drive(K, G, nu) >= gamma_min
-
-    def step(_, c):
-        p, lo, hi = c
-        f = _drive(p, K, G, gamma_min, nu)
-        lo = jnp.where(f < 0, p, lo)
-        hi = jnp.where(f >= 0, p, hi)
-        dfdp = 1.0 + analytic.U_a(p, K, G, nu) * (1.0 + 1.0 / nu)
-        newton = p - f / jnp.where(dfdp > 0, dfdp, 1.0)
-        inside = (newton > lo) & (newton < hi) & (dfdp > 0)
-        return jnp.where(inside, newton, 0.5 * (lo + hi)), lo, hi
-
-    p0 = jnp.minimum(gamma_min, 0.5 * p_hi)
-    p, _, _ = lax.fori_loop(0, iterations, step, (p0, jnp.zeros_like(p_hi), p_hi))
-    return jnp.where(ok, p, jnp.nan)
+def _onset_value(K, G, gamma_min, nu):
+    """The value of :func:`jaxcrack.analytic.onset_pressure` (its Newton iterations are not
+    differentiated: :func:`_onset` supplies the implicit derivative)."""
+    return analytic.onset_pressure(K, G, nu=nu, gamma_min=gamma_min)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
@@ -853,8 +834,8 @@ def onset_pressure(K, G, dgamma=None, nu: float = 2.0, *, gamma_min=None):
         dp/dtheta = -p (dU_a/dtheta) / (1 + (1 + 1/nu) U_a),   dp/dgamma_min = 1 / (same).
 
     The value is that of :func:`jaxcrack.analytic.onset_pressure` (``gamma_min = 1 - dgamma``
-    by default; the same iteration as a ``lax.fori_loop``); the derivative does not go through
-    the Newton iterations. ``nan`` (value and derivative) where air never invades. Broadcasts
+    by default); the derivative does not go through its Newton iterations. ``nan`` (value
+    and derivative) where air never invades. Broadcasts
     over ``K``, ``G``, ``gamma_min``; jit/vmap/grad/jacfwd all apply.
     """
     if gamma_min is None:
