@@ -359,10 +359,15 @@ def _optax_minimize(fun, grad_fn, x0, gtol, maxiter):
 # --------------------------------------------------------------------------------------------
 
 
-def _strip_factor(lattice, x, p, params):
-    floor = precond.uniform_gradient_hessian(lattice, p, params)
-    Hc = precond.cell_gradient_hessians(lattice, free_to_full(lattice, x), params)
-    return precond.factorize(lattice, precond.strip_average(lattice, Hc, floor))
+def _preconditioner(lattice, p, params, x=None):
+    """``q -> P^{-1} q`` for the uniform-state operator at ``p``, or (given the state ``x``)
+    the strip-homogenised operator of its per-cell Hessians."""
+    H = precond.uniform_gradient_hessian(lattice, p, params)
+    if x is not None:
+        Hc = precond.cell_gradient_hessians(lattice, free_to_full(lattice, x), params)
+        H = precond.strip_average(lattice, Hc, H)
+    factor = precond.factorize(lattice, H)
+    return lambda q: precond.apply_inverse(lattice, factor, q)
 
 
 def _restarted_plbfgs(lattice, grad_fn, x0, p, params, gtol, maxiter, chunk=300):
@@ -375,13 +380,12 @@ def _restarted_plbfgs(lattice, grad_fn, x0, p, params, gtol, maxiter, chunk=300)
 
     def body(c):
         x, it, nge, gn, k = c
-        factor = _strip_factor(lattice, x, p, params)
         x, info = lbfgs_minimize(
             grad_fn,
             x,
             gtol,
             jnp.minimum(chunk, maxiter - it),
-            hinv=lambda q: precond.apply_inverse(lattice, factor, q),
+            hinv=_preconditioner(lattice, p, params, x),
         )
         return x, it + info.iterations, nge + info.grad_evals, info.grad_norm, k + 1
 
@@ -411,13 +415,8 @@ def _auto(lattice, grad_fn, x0, p, params, gtol, maxiter):
        from the descended state, up to 50 iterations;
     3. if Newton stalls, strip-preconditioned L-BFGS restarts for the remaining budget.
     """
-    factor = precond.factorize(lattice, precond.uniform_gradient_hessian(lattice, p, params))
     x, info = lbfgs_minimize(
-        grad_fn,
-        x0,
-        gtol,
-        min(AUTO_SWITCH, maxiter),
-        hinv=lambda q: precond.apply_inverse(lattice, factor, q),
+        grad_fn, x0, gtol, min(AUTO_SWITCH, maxiter), hinv=_preconditioner(lattice, p, params)
     )
 
     def newton_then_restart(x):
@@ -477,10 +476,8 @@ def relax_free(lattice, x0, phi, p, params, solver="auto", gtol=DEFAULT_GTOL, ma
         )
         return x, RelaxInfo(it, nge, gn, (gn <= gtol) & jnp.all(jnp.isfinite(x)))
     if solver == "newton-tr":
-        H = precond.uniform_gradient_hessian(lattice, p, params)
-        factor = precond.factorize(lattice, H)
         x, it, nge, gn = trust_region_newton(
-            grad_fn, x0, gtol, maxiter, lambda q: precond.apply_inverse(lattice, factor, q)
+            grad_fn, x0, gtol, maxiter, _preconditioner(lattice, p, params)
         )
         return x, RelaxInfo(it, nge, gn, (gn <= gtol) & jnp.all(jnp.isfinite(x)))
     if solver == "plbfgs-restart":
@@ -488,15 +485,9 @@ def relax_free(lattice, x0, phi, p, params, solver="auto", gtol=DEFAULT_GTOL, ma
     if solver == "auto":
         return _auto(lattice, grad_fn, x0, p, params, gtol, maxiter)
     if solver in ("plbfgs", "plbfgs-strip"):
-        if solver == "plbfgs-strip":
-            floor = precond.uniform_gradient_hessian(lattice, p, params)
-            Hc = precond.cell_gradient_hessians(lattice, free_to_full(lattice, x0), params)
-            H = precond.strip_average(lattice, Hc, floor)
-        else:
-            H = precond.uniform_gradient_hessian(lattice, p, params)
-        factor = precond.factorize(lattice, H)
+        x_strip = x0 if solver == "plbfgs-strip" else None
         return lbfgs_minimize(
-            grad_fn, x0, gtol, maxiter, hinv=lambda q: precond.apply_inverse(lattice, factor, q)
+            grad_fn, x0, gtol, maxiter, hinv=_preconditioner(lattice, p, params, x_strip)
         )
     if solver in ("jaxopt-lbfgs", "jaxopt-ncg"):
         return _jaxopt_minimize(solver, fun, grad_fn, x0, gtol, maxiter)
