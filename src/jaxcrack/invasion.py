@@ -14,7 +14,9 @@ dry interface cell is a dry cell sharing an edge with a wet cell. A wet one is u
 
 The step is a pure function of an immutable :class:`InvasionState`; ``phi`` is a float mask so
 nothing retraces as cells flip. :func:`simulate_batch` vmaps the same step over lanes, which run
-in lockstep; each lane stops on its own condition and then idles.
+in lockstep; each lane stops on its own condition and then idles. With several local devices the
+lanes are split over them (``jax.shard_map`` over a mesh axis ``"seeds"``), each device vmapping
+its own block.
 
 :class:`Runner` is the host-side driver behind both: it validates the inputs, calls the step
 once per event and keeps the event table. Between two calls the run sits at an event boundary,
@@ -58,6 +60,7 @@ __all__ = [
     "advance",
     "simulate",
     "simulate_batch",
+    "seed_shards",
     "Runner",
     "ResumePoint",
     "NewEvent",
@@ -288,22 +291,75 @@ def advance(lattice, cfg: _Config, state: InvasionState, gamma, params: Params, 
     return new_state, record
 
 
-@functools.cache
-def _compiled_advance(lattice, cfg, batched):
-    f = functools.partial(advance, lattice, cfg)
-    if batched:
-        f = jax.vmap(f, in_axes=(0, 0, None, None))
-    return jax.jit(f)
+SEED_AXIS = "seeds"
+
+
+def _seed_mesh(n_shards: int):
+    return jax.make_mesh((n_shards,), (SEED_AXIS,), devices=jax.local_devices()[:n_shards])
+
+
+def _over_lanes(f, batched: bool, n_shards: int):
+    """vmap ``f(lane_a, lane_b, shared_c, shared_d)`` over its first two arguments, and with
+    ``n_shards > 1`` split the lanes over that many local devices with ``shard_map``: each
+    device vmaps its own block of lanes. Each block then runs its own while-loops, so a device
+    whose lanes converge early does not wait inside the step for the others, and the
+    projected-Newton ``pure_callback`` runs on the host thread of each device."""
+    if not batched:
+        return jax.jit(f)
+    f = jax.vmap(f, in_axes=(0, 0, None, None))
+    if n_shards == 1:
+        return jax.jit(f)
+    P = jax.sharding.PartitionSpec
+    mesh = _seed_mesh(n_shards)
+    stepped = jax.jit(
+        jax.shard_map(
+            f,
+            mesh=mesh,
+            in_specs=(P(SEED_AXIS), P(SEED_AXIS), P(), P()),
+            out_specs=P(SEED_AXIS),
+            check_vma=False,
+        )
+    )
+    on_lanes = jax.sharding.NamedSharding(mesh, P(SEED_AXIS))
+    shared = jax.sharding.NamedSharding(mesh, P())
+
+    # shard_map wants its inputs laid out as its specs say; after the first call the state
+    # already is, and device_put is then a no-op.
+    def call(a, b, c, d):
+        a, b = jax.device_put((a, b), on_lanes)
+        c, d = jax.device_put((c, d), shared)
+        return stepped(a, b, c, d)
+
+    call.jitted = stepped
+    return call
 
 
 @functools.cache
-def _compiled_relax(lattice, cfg, batched):
+def _compiled_advance(lattice, cfg, batched, n_shards=1):
+    return _over_lanes(functools.partial(advance, lattice, cfg), batched, n_shards)
+
+
+@functools.cache
+def _compiled_relax(lattice, cfg, batched, n_shards=1):
     def f(u, phi, p, params):
         return _relax_u(lattice, cfg, u, phi, p, params)
 
-    if batched:
-        f = jax.vmap(f, in_axes=(0, 0, None, None))
-    return jax.jit(f)
+    return _over_lanes(f, batched, n_shards)
+
+
+def seed_shards(n_lanes: int, shard: bool | None = None) -> int:
+    """How many local devices :func:`simulate_batch` splits ``n_lanes`` lanes over.
+
+    ``shard=None`` (default) uses every local device when there are several and one otherwise;
+    ``False`` forces one device (plain vmap); ``True`` asks for all local devices. Never more
+    devices than lanes. Lanes are padded to a multiple of the device count with idle copies.
+    """
+    if shard is not None and not isinstance(shard, bool):
+        raise ValueError(f"shard must be None, True or False, got {shard!r}")
+    n_dev = jax.local_device_count()
+    if shard is False or n_dev == 1:
+        return 1
+    return max(1, min(n_dev, int(n_lanes)))
 
 
 def initial_state(lattice, gamma, params, p_index, *, start="onset"):
@@ -573,6 +629,7 @@ class Runner:
         on_nonconvergence="warn",
         start="onset",
         resume: ResumePoint | None = None,
+        shard: bool | None = None,
     ):
         require_x64()
         if isinstance(lattice, TriangularLattice):
@@ -597,6 +654,9 @@ class Runner:
         self.gamma_b = gamma_b
         self.batched = bool(batched)
         self.B = gamma_b.shape[0]
+        self.n_shards = seed_shards(self.B, shard) if self.batched else 1
+        # Idle copies of the last lane fill the final device's block (they start done).
+        self._n_lanes = -(-self.B // self.n_shards) * self.n_shards
         self.cfg = _Config(solver, float(gtol), maxiter)
         self.snapshot_every = snapshot_every
         self.on_nonconvergence = on_nonconvergence
@@ -629,9 +689,10 @@ class Runner:
                 np.iinfo(np.int64).max if max_events is None else int(max_events), dtype=jnp.int64
             ),
         )
-        gamma_j = jnp.asarray(gamma_b)
+        pad = self._n_lanes - self.B
+        gamma_j = jnp.asarray(np.concatenate([gamma_b, np.repeat(gamma_b[-1:], pad, axis=0)]))
         self._gamma_in = gamma_j if self.batched else gamma_j[0]
-        self._step = _compiled_advance(lattice, self.cfg, self.batched)
+        self._step = _compiled_advance(lattice, self.cfg, self.batched, self.n_shards)
         self.columns = [{name: [] for name, _ in COLUMNS} for _ in range(self.B)]
         self.snapshots = [[] for _ in range(self.B)]
         self.stop_override = [None] * self.B
@@ -640,11 +701,13 @@ class Runner:
         if resume is None:
             n0 = self.onset_index
             states = [
-                initial_state(lattice, gamma_j[b], params, n0, start=start) for b in range(self.B)
+                initial_state(lattice, gamma_j[b], params, n0, start=start)
+                for b in range(self._n_lanes)
             ]
             state = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
+            state = state._replace(done=jnp.arange(self._n_lanes) >= self.B)
             # Polish the analytic start (it is exact when b |U_a| > 1, else this does the work).
-            relax_fn = _compiled_relax(lattice, self.cfg, True)
+            relax_fn = _compiled_relax(lattice, self.cfg, True, self.n_shards)
             u0, _ = relax_fn(state.u, state.phi, n0 * dp, params)
             state = state._replace(u=u0)
             if not self.batched:
@@ -839,6 +902,7 @@ def _run(
     on_nonconvergence,
     progress,
     start,
+    shard=None,
 ):
     runner = Runner(
         lattice,
@@ -855,6 +919,7 @@ def _run(
         snapshot_every=snapshot_every,
         on_nonconvergence=on_nonconvergence,
         start=start,
+        shard=shard,
     )
     runner.warn_stacklevel = 4  # step -> _run -> simulate -> the user's call
     show = sys.stderr.isatty() if progress is None else bool(progress)
@@ -1020,12 +1085,18 @@ def simulate_batch(
     on_nonconvergence="warn",
     progress=None,
     start="onset",
+    shard=None,
 ):
     """Run ``B`` lanes (one per row of ``gammas`` ``(B, M)``) in lockstep with ``jax.vmap``.
 
     All lanes share ``params`` and start at the earliest lane's onset. Each lane stops on its
     own condition. Returns a list of ``B`` :class:`SimulationResult`, each equal to the run
     :func:`simulate` gives for that gamma with the same ``start`` grid index.
+
+    With several local devices (GPUs, or CPU devices forced by
+    ``XLA_FLAGS=--xla_force_host_platform_device_count=N``) the lanes are split over them with
+    ``jax.shard_map`` over a one-axis mesh named ``"seeds"``; each device vmaps its block.
+    ``shard=False`` keeps everything on one device; see :func:`seed_shards`.
     """
     require_x64()
     g = (
@@ -1049,6 +1120,7 @@ def simulate_batch(
         on_nonconvergence=on_nonconvergence,
         progress=progress,
         start=start,
+        shard=shard,
     )
 
 
