@@ -1,0 +1,345 @@
+"""Shared helpers of the reproduction scripts (issue #6, "Reproduction of the paper").
+
+Each ``figN_*.py`` script reproduces one figure of S. Kitsunezaki, PRE 87, 052805 (2013) at one
+of three scales:
+
+- ``small``: sizes that run on a 2-core CPU in well under an hour for the whole set;
+- ``paper``: the paper's sizes and seed counts (80x80 for Figs. 2-4, 40x40 with 8 seeds for
+  Figs. 5-7, 100 seeds for Fig. 8);
+- ``smoke`` (hidden): tiny sizes for the tests.
+
+Every script writes ``<out>/<name>.png`` and ``<out>/<name>.json`` (the measured numbers). Runs
+are cached as pickles under ``<out>/.cache/`` (not committed) so that figures sharing runs
+(Fig. 3 and 4 share one panel; Figs. 5, 6 and 7 share one parameter sweep) compute them once.
+
+Moments ``X_0``, ``X_1`` are the area-weighted ones of :mod:`jaxcrack.observables` (``X_0`` is the
+mean dry depth in cell edges), so ``alpha'`` is fitted on ``X_0 < 1`` with that convention.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import heapq
+import json
+import math
+import os
+import pickle
+import platform
+import sys
+import time
+import warnings
+from pathlib import Path
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+import jaxcrack as jc  # noqa: E402
+
+SCALES = ("small", "paper", "smoke")
+DEFAULT_OUT = Path(__file__).resolve().parents[2] / "docs" / "reproduction"
+DPI = 110
+
+
+# --------------------------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------------------------
+
+
+def parser(description: str) -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=description)
+    ap.add_argument(
+        "--scale",
+        choices=SCALES,
+        default="small",
+        metavar="{small,paper}",
+        help="small: CPU-sized lattices and seed counts (default); paper: the paper's sizes",
+    )
+    ap.add_argument(
+        "--out",
+        type=Path,
+        default=DEFAULT_OUT,
+        help=f"output folder for the PNG and JSON files (default {DEFAULT_OUT})",
+    )
+    ap.add_argument("--no-cache", action="store_true", help="recompute runs found in the cache")
+    ap.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="show progress bars (default: when stderr is a terminal)",
+    )
+    return ap
+
+
+def parse(description: str, argv=None) -> argparse.Namespace:
+    args = parser(description).parse_args(argv)
+    if args.progress is None:
+        args.progress = sys.stderr.isatty()
+    args.out = Path(args.out)
+    args.out.mkdir(parents=True, exist_ok=True)
+    return args
+
+
+def bar(iterable, args, **kw):
+    """A tqdm bar when progress is on, the plain iterable otherwise."""
+    if not args.progress:
+        return iterable
+    from tqdm.auto import tqdm
+
+    return tqdm(iterable, dynamic_ncols=True, **kw)
+
+
+# --------------------------------------------------------------------------------------------
+# Output
+# --------------------------------------------------------------------------------------------
+
+
+def _jsonable(v):
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return _jsonable(v.tolist())
+    if isinstance(v, (np.bool_, bool)):
+        return bool(v)
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, (float, np.floating)):
+        v = float(v)
+        return v if math.isfinite(v) else None  # strict JSON has no NaN/inf
+    if isinstance(v, Path):
+        return str(v)
+    return v
+
+
+def machine() -> dict:
+    cpu = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "jaxcrack": jc.__version__,
+        "python": platform.python_version(),
+    }
+
+
+def write_json(args, name: str, data: dict, t0: float) -> Path:
+    data = dict(data)
+    data["figure"] = name
+    data["scale"] = args.scale
+    data["wall_s"] = time.time() - t0
+    data["machine"] = machine()
+    path = args.out / f"{name}.json"
+    path.write_text(json.dumps(_jsonable(data), indent=1, allow_nan=False) + "\n")
+    return path
+
+
+def write_png(args, name: str, fig) -> Path:
+    path = args.out / f"{name}.png"
+    fig.savefig(path, format="png", dpi=DPI)
+    return path
+
+
+def figure(figsize, **kw):
+    from matplotlib.figure import Figure
+
+    return Figure(figsize=figsize, layout="constrained", **kw)
+
+
+# --------------------------------------------------------------------------------------------
+# Runs (cached)
+# --------------------------------------------------------------------------------------------
+
+
+def _key(d: dict) -> str:
+    return hashlib.sha1(json.dumps(_jsonable(d), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def run(args, *, n, K, G, dgamma, seed=0, snapshot_every=None, **stops):
+    """One :func:`jaxcrack.simulate` run on an ``n x n`` lattice, cached under ``out/.cache``.
+
+    Non-convergence is warned by the library; here the warnings are counted (not printed) and
+    kept on the result as ``result.n_warnings``; ``result.wall_s`` is the run's wall time (0 when
+    it came from the cache, then ``result.cached`` is True).
+    """
+    spec = dict(n=n, K=K, G=G, dgamma=dgamma, seed=seed, snapshot_every=snapshot_every, **stops)
+    cache = args.out / ".cache" / f"run-{_key(spec)}.pkl"
+    if cache.exists() and not args.no_cache:
+        with cache.open("rb") as f:
+            res = pickle.load(f)
+        res.cached = True
+        return res
+    lat = jc.TriangularLattice(n, n)
+    gamma = jc.random_gamma(seed, lat, dgamma)
+    t = time.time()
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        res = jc.simulate(
+            lat,
+            gamma,
+            jc.Params(K, G, dgamma),
+            snapshot_every=snapshot_every,
+            on_nonconvergence="warn",
+            progress=False,
+            **stops,
+        )
+    res.wall_s = time.time() - t
+    res.n_warnings = sum(1 for x in w if "converge" in str(x.message).lower())
+    res.cached = False
+    res.spec = spec
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    tmp = cache.with_suffix(".tmp")
+    with tmp.open("wb") as f:
+        pickle.dump(res, f)
+    tmp.replace(cache)
+    return res
+
+
+def nonconverged_fraction(res) -> float:
+    """Fraction of events whose relaxation (after the flip or in a preceding pressure step)
+    did not reach the tolerance."""
+    if res.n_events == 0:
+        return 0.0
+    bad = ~(np.asarray(res.events.converged) & np.asarray(res.events.p_steps_converged))
+    return float(np.mean(bad))
+
+
+def run_summary(res) -> dict:
+    obs = res.observables
+    last = res.n_events - 1
+    return {
+        "n_events": res.n_events,
+        "stop_reason": res.stop_reason,
+        "p_first": float(res.events.p[0]) if res.n_events else None,
+        "p_final": float(res.p),
+        "reduced_p_final": (float(res.p) - 1.0) / float(res.params.dgamma),
+        "dry_fraction": float(obs.dry_fraction[last]) if res.n_events else 0.0,
+        "X_max": float(obs.X_max[last]) if res.n_events else 0.0,
+        "X_0": float(obs.X_0[last]) if res.n_events else 0.0,
+        "nonconverged_fraction": nonconverged_fraction(res),
+        "wall_s": float(getattr(res, "wall_s", 0.0)),
+        "cached": bool(getattr(res, "cached", False)),
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Physics helpers
+# --------------------------------------------------------------------------------------------
+
+
+def plain_invasion_percolation(lattice, gamma, n_events=None):
+    """Conventional invasion percolation without trapping, in NumPy (the reference of the
+    G = 0 equivalence of Sec. IV).
+
+    Same rule as the G = 0 check in ``tests/test_invasion.py``: the accessible cells are the wet
+    cells sharing an edge with the top surface or with a dry cell; at each step the accessible
+    cell with the smallest ``gamma`` dries. Implemented with a heap (ties cannot occur for
+    continuous random ``gamma``).
+
+    Returns:
+      ``(n_events,)`` int array of cells in drying order (all cells when ``n_events`` is None).
+    """
+    gamma = np.asarray(gamma, dtype=np.float64)
+    nbr = np.asarray(lattice.neighbors)
+    M = gamma.size
+    n_events = M if n_events is None else min(int(n_events), M)
+    queued = np.zeros(M, bool)
+    heap = []
+    for m in np.flatnonzero(lattice.top_cells):
+        heapq.heappush(heap, (gamma[m], int(m)))
+        queued[m] = True
+    order = []
+    while heap and len(order) < n_events:
+        _, m = heapq.heappop(heap)
+        order.append(m)
+        for q in nbr[m]:
+            if q >= 0 and not queued[q]:
+                queued[q] = True
+                heapq.heappush(heap, (gamma[q], int(q)))
+    return np.asarray(order, dtype=np.int64)
+
+
+def fill_ratio(res) -> float:
+    """Dry fraction over ``X_max`` at the end of a run: the fraction of the layer above the
+    deepest dry cell that is dry. About ``1/Ny`` for one crack a cell wide, O(0.3) for an
+    IP cluster."""
+    if res.n_events == 0:
+        return float("nan")
+    xm = float(res.observables.X_max[-1])
+    return float(res.observables.dry_fraction[-1]) / xm if xm > 0 else float("nan")
+
+
+def shear_band_cells(res) -> dict:
+    """Wet cells of the final state that have expanded to ``|tr U| < |U_i|/4`` although they do
+    not touch a dry cell or the surface: the signature of shear bands ("wet cells in such shear
+    bands expand until u_aa ~ 0", Sec. III B). Returns the count and the fraction of wet
+    non-interface cells."""
+    lat = res.lattice
+    phi = np.asarray(res.phi) > 0.5
+    from jaxcrack.plot import volumetric_strain_np
+
+    tr = volumetric_strain_np(lat, res.u)
+    nbr = np.asarray(lat.neighbors)
+    touches_dry = np.array([np.any(phi[q[q >= 0]]) for q in nbr])
+    bulk_wet = ~phi & ~touches_dry & ~np.asarray(lat.top_cells)
+    Ui = float(jc.analytic.U_i(float(res.p), float(res.params.K)))
+    expanded = bulk_wet & (np.abs(tr) < 0.25 * abs(Ui))
+    return {
+        "count": int(expanded.sum()),
+        "fraction_of_bulk_wet": float(expanded.sum() / max(bulk_wet.sum(), 1)),
+    }
+
+
+def first_per_x0_mean(results):
+    """``(X0, X1_mean)``: ``X_1`` averaged over runs at equal ``X_0``, each run contributing its
+    first event reaching that ``X_0`` (the averaging of :func:`jaxcrack.plot.plot_delta_x`)."""
+    from jaxcrack.plot import _first_per_x0
+
+    tables = [
+        _first_per_x0(np.asarray(r.observables.X_0), np.asarray(r.observables.X_1)) for r in results
+    ]
+    keys = sorted(set().union(*tables))
+    X0 = np.array(keys, dtype=np.float64)
+    X1 = np.array([np.mean([t[k] for t in tables if k in t]) for k in keys], dtype=np.float64)
+    return X0, X1
+
+
+def alpha_of(results, x0_max=1.0):
+    """``alpha'`` of the seed-averaged ``Delta X(X_0)`` (fit on ``X_0 < x0_max``) and the spread
+    over seeds: ``(alpha, stderr_of_fit, per_seed_list)``; NaN where a fit has < 2 points."""
+    X0, X1 = first_per_x0_mean(results)
+    DX = np.asarray(jc.delta_x(X0, X1))
+    try:
+        a, err = jc.alpha_prime(X0, DX, x0_max=x0_max)
+    except ValueError:
+        a, err = float("nan"), float("nan")
+    per = []
+    for r in results:
+        x0, x1 = first_per_x0_mean([r])
+        try:
+            per.append(jc.alpha_prime(x0, np.asarray(jc.delta_x(x0, x1)), x0_max=x0_max)[0])
+        except ValueError:
+            per.append(float("nan"))
+    return a, err, per
+
+
+class Timer:
+    def __init__(self):
+        self.t0 = time.time()
+
+    def __call__(self) -> float:
+        return time.time() - self.t0
