@@ -1,4 +1,5 @@
-"""The ``jaxcrack`` command line: ``run``, ``resume``, ``plot``, ``info`` and ``demo``.
+"""The ``jaxcrack`` command line: ``run``, ``resume``, ``plot``, ``info``, ``demo``, ``sweep`` and
+``summarize``.
 
 Exit codes: 0 success; 2 invalid input (the message names the parameter), including a run
 directory that cannot be used as asked; 1 a failed run (the message names the event and the
@@ -165,6 +166,16 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="replace the run files in an existing run directory",
     )
+    r.add_argument(
+        "--seeds",
+        metavar="START:STOP",
+        default=None,
+        help=(
+            "an ensemble: one run directory OUT/seed-<s> per seed (STOP exclusive, or a list "
+            "'0,3,7'), run one after another; rerunning the same command skips finished seeds "
+            "and resumes unfinished ones"
+        ),
+    )
     _add_run_options(r)
     _add_output_options(r)
 
@@ -227,6 +238,91 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--formats", default="png,pdf", help="[png,pdf]")
     d.add_argument("--movie", action="store_true", help="also an animated GIF of the snapshots")
     _add_output_options(d)
+
+    w = sub.add_parser(
+        "sweep",
+        help="run a parameter sweep (grid or list of points) on dask",
+        description=(
+            "Run every point of SWEEP.toml ([base] settings, a [grid] of values and/or "
+            "[[points]]; see the README, 'Parameter sweeps'). Each point (a parameter set with "
+            "its seeds) goes to SWEEP_DIR/points/<hash of its canonical parameters>/, one run "
+            "directory per seed; a point is complete when its checksummed marker complete.json "
+            "verifies. A rerun skips complete points and resumes partial ones. Runs on a "
+            "dask LocalCluster sized to the machine unless --scheduler or --point-index is given. "
+            "Exit codes: 0 every point complete, 1 some point failed, 2 invalid input."
+        ),
+    )
+    w.add_argument("spec", metavar="SWEEP.toml", help="sweep specification")
+    w.add_argument(
+        "--out",
+        "-o",
+        metavar="SWEEP_DIR",
+        default=None,
+        help="sweep directory [[sweep] out of the file, else the file name without .toml]",
+    )
+    g = w.add_mutually_exclusive_group()
+    g.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="worker processes of the LocalCluster (one thread each) [the usable cores]",
+    )
+    g.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        default=None,
+        help="attach to a running dask scheduler (e.g. tcp://host:8786) instead",
+    )
+    g.add_argument(
+        "--point-index",
+        type=int,
+        default=None,
+        metavar="I",
+        help="run only point I (0-based, see --dry-run) in this process, without dask "
+        "(for job arrays: --point-index $SLURM_ARRAY_TASK_ID)",
+    )
+    g.add_argument(
+        "--serial",
+        action="store_true",
+        help="run every point in this process, one after another, without dask",
+    )
+    w.add_argument(
+        "--retries",
+        type=int,
+        default=1,
+        metavar="N",
+        help="dask retries of a task that raised; a retry resumes its run directory [1]",
+    )
+    w.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="list the points, their directories and states; run nothing",
+    )
+    _add_output_options(w)
+
+    z = sub.add_parser(
+        "summarize",
+        help="one CSV row per sweep point, and the alpha' figures",
+        description=(
+            "Write SWEEP_DIR/summary.csv with one row per point (parameters, Gamma, onset "
+            "pressure, alpha' with its standard error from the seed-averaged Delta X, final dry "
+            "fraction, events, compute time) and the figures alpha_vs_inverse_G (Fig. 6 style) "
+            "and alpha_vs_Gamma (Fig. 7 style) into SWEEP_DIR/figures. Unfinished points are "
+            "summarised from what they hold (status column)."
+        ),
+    )
+    z.add_argument("dir", metavar="SWEEP_DIR", help="sweep directory")
+    z.add_argument("--out", "-o", metavar="DIR", help="folder for summary.csv and figures/")
+    z.add_argument(
+        "--x0-max",
+        type=float,
+        default=None,
+        metavar="X",
+        help="alpha' fit window 0 < X_0 < X [the [sweep] x0_max of the sweep, else 1]",
+    )
+    z.add_argument("--formats", default="png,pdf", help="comma-separated formats [png,pdf]")
+    z.add_argument("--quiet", "-q", action="store_true", help="print errors only")
     return ap
 
 
@@ -256,26 +352,30 @@ def load_config(file) -> dict:
             raise UsageError(
                 f"config file {file}: unknown key {k!r}; known keys: {', '.join(RUN_KEYS)}"
             )
-        kind = RUN_KEYS[key][0]
-        if isinstance(v, str) and v.lower() in ("none", "off") and key in _OPTIONAL:
-            out[key] = NONE
-            continue
-        ok = (
-            (kind is int and isinstance(v, int) and not isinstance(v, bool))
-            or (kind is float and isinstance(v, (int, float)) and not isinstance(v, bool))
-            or (kind is str and isinstance(v, str))
-        )
-        if not ok:
-            raise UsageError(
-                f"config file {file}: {key} must be a{'n' if kind is int else ''} "
-                f"{kind.__name__}, got {v!r}"
-            )
-        out[key] = float(v) if kind is float else v
-        if key in _CHOICES and v not in _CHOICES[key]:
-            raise UsageError(
-                f"config file {file}: {key} must be one of {', '.join(_CHOICES[key])}, got {v!r}"
-            )
+        try:
+            out[key] = _config_value(key, v)
+        except UsageError as exc:
+            raise UsageError(f"config file {file}: {exc}") from None
     return out
+
+
+def _config_value(key, v):
+    """A TOML value of the option ``key`` typed as in :data:`RUN_KEYS` (``NONE`` for 'none'
+    where the option is optional); :class:`UsageError` naming the key otherwise. Shared by
+    config files and sweep files."""
+    kind = RUN_KEYS[key][0]
+    if isinstance(v, str) and v.lower() in ("none", "off") and key in _OPTIONAL:
+        return NONE
+    ok = (
+        (kind is int and isinstance(v, int) and not isinstance(v, bool))
+        or (kind is float and isinstance(v, (int, float)) and not isinstance(v, bool))
+        or (kind is str and isinstance(v, str))
+    )
+    if not ok:
+        raise UsageError(f"{key} must be a{'n' if kind is int else ''} {kind.__name__}, got {v!r}")
+    if key in _CHOICES and v not in _CHOICES[key]:
+        raise UsageError(f"{key} must be one of {', '.join(_CHOICES[key])}, got {v!r}")
+    return float(v) if kind is float else v
 
 
 def _merged(args, keys) -> tuple[dict, set]:
@@ -496,6 +596,8 @@ def _sim_options(opts):
 
 
 def cmd_run(args, *, label=None, cmd="jaxcrack run") -> int:
+    if getattr(args, "seeds", None) is not None:
+        return cmd_run_seeds(args)
     opts, given = _merged(args, list(RUN_KEYS))
     if "seed" in given and opts.get("gamma_file"):
         raise UsageError("give either seed or gamma_file, not both")
@@ -754,6 +856,162 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_run_seeds(args) -> int:
+    """``jaxcrack run --seeds START:STOP``: one run directory ``OUT/seed-<s>`` per seed, run one
+    after another with everything a single run does (checkpoints, SIGINT/SIGTERM). A seed
+    directory that already holds this run is continued (finished: skipped, unfinished:
+    resumed; its settings are checked), so rerunning the command completes an interrupted
+    ensemble; ``--overwrite`` starts every seed again."""
+    from .io import MANIFEST
+    from .sweep import parse_seeds, seed_dir_name
+
+    if args.seed is not None:
+        raise UsageError("give --seed or --seeds, not both")
+    seeds = parse_seeds(args.seeds, "--seeds")
+    opts, _ = _merged(args, list(RUN_KEYS))
+    if opts.get("gamma_file"):
+        raise UsageError("--seeds draws gamma from each seed; it cannot be used with gamma_file")
+    if opts["snapshot_every"] is None:
+        opts["snapshot_every"] = default_snapshot_every(
+            opts["nx"], opts["stop_depth"], opts["max_events"]
+        )
+    base = Path(opts["out"] or _default_out(opts["nx"], opts["ny"]))
+    rep = _Reporter(quiet=args.quiet, progress=False)
+    rep.log(f"jaxcrack run: {len(seeds)} seeds ({args.seeds}) -> {base}/seed-<s>")
+    codes = {}
+    for s in seeds:
+        out = base / seed_dir_name(s)
+        if (out / MANIFEST).exists() and not args.overwrite:
+            keys = [k for k in RUN_KEYS if k not in _CADENCE and k not in ("out", "gamma_file")]
+            ns = argparse.Namespace(
+                dir=str(out),
+                config=None,
+                quiet=args.quiet,
+                progress=args.progress,
+                checkpoint_every=None,
+                checkpoint_seconds=None,
+                gamma_file=None,
+                **{k: opts[k] for k in keys if k != "seed"},
+                seed=s,
+            )
+            code = cmd_resume(ns)
+        else:
+            ns = argparse.Namespace(**vars(args))
+            ns.seeds, ns.seed, ns.out = None, s, str(out)
+            ns.snapshot_every = opts["snapshot_every"]
+            code = cmd_run(ns, cmd=f"jaxcrack run (seed {s})")
+        if code in (130, 143):  # interrupted: stop the ensemble, the checkpoint is written
+            return code
+        codes[s] = code
+    failed = [s for s, c in codes.items() if c != 0]
+    rep.log(
+        f"jaxcrack run: {len(seeds) - len(failed)} of {len(seeds)} seeds finished in {base}"
+        + (f"; failed: {failed}" if failed else "")
+    )
+    return max(codes.values()) if failed else 0
+
+
+def _sweep_dir(args, spec) -> Path:
+    if args.out:
+        return Path(args.out)
+    if spec.out:
+        return Path(spec.out)
+    return Path(args.spec).with_suffix("")
+
+
+def cmd_sweep(args) -> int:
+    from . import sweep as sw
+
+    spec = sw.load_spec(args.spec)  # validates every point before anything starts
+    if args.workers is not None and args.workers < 1:
+        raise UsageError(f"workers must be an integer >= 1, got {args.workers}")
+    if args.retries < 0:
+        raise UsageError(f"retries must be an integer >= 0, got {args.retries}")
+    n = len(spec.points)
+    if args.point_index is not None and not 0 <= args.point_index < n:
+        raise UsageError(
+            f"point-index {args.point_index} is out of range: {args.spec} has {n} points "
+            f"(0 .. {n - 1})"
+        )
+    out = _sweep_dir(args, spec)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"sweep directory {out} exists and is not a directory")
+    rep = _Reporter(quiet=args.quiet, progress=False)
+    if args.dry_run:
+        print(f"{n} points -> {out}")
+        for p in spec.points:
+            state = sw.marker_state(sw.point_dir(out, p), p)[0]
+            state = {"absent": "pending", "invalid": "invalid marker"}.get(state, state)
+            print(f"{p.index:4d}  {p.hash}  {state:8s}  {p.describe()}")
+        return 0
+    t0 = time.perf_counter()
+    if args.point_index is not None or args.serial:
+        _setup_jax()
+        sw.write_listing(out, spec)
+        idx = [args.point_index] if args.point_index is not None else range(n)
+        states = []
+        with _StopFlag(rep) as flag, warnings.catch_warnings():
+            warnings.simplefilter("always", RuntimeWarning)
+            warnings.showwarning = _warning_printer(rep)
+            for i in idx:
+                st = sw.run_point(out, spec, i, log=rep.log, should_stop=flag)
+                states.append(st)
+                if st == "interrupted":
+                    return 128 + (flag.signum or signal.SIGINT)
+        done = sum(st in ("complete", "skipped") for st in states)
+        rep.log(
+            f"jaxcrack sweep: {done} of {len(states)} point(s) complete "
+            f"({states.count('skipped')} skipped as already complete, "
+            f"{len(states) - done} failed) in {time.perf_counter() - t0:.1f} s; {out}"
+        )
+        return 0 if done == len(states) else 1
+    progress = (sys.stderr.isatty() and not args.quiet) if args.progress is None else args.progress
+    report = sw.run_sweep(
+        out,
+        spec,
+        scheduler=args.scheduler,
+        workers=args.workers,
+        retries=args.retries,
+        progress=progress,
+        log=rep.log,
+    )
+    ran = report.complete - report.skipped
+    line = (
+        f"jaxcrack sweep: {report.complete} of {report.n_points} points complete ({ran} computed "
+        f"now, {report.skipped} skipped as already complete), {len(report.failed)} failed, in "
+        f"{time.perf_counter() - t0:.1f} s; results in {out}"
+    )
+    if report.failed:
+        print(line, file=sys.stderr)
+        for i, why in sorted(report.failed.items()):
+            print(f"  point {i}: {why}", file=sys.stderr)
+        print("rerun the same command to retry them (complete points are skipped)", file=sys.stderr)
+        return 1
+    rep.log(line)
+    return 0
+
+
+def cmd_summarize(args) -> int:
+    formats = _formats(args.formats)
+    if args.x0_max is not None and not (args.x0_max > 0 and math.isfinite(args.x0_max)):
+        raise UsageError(f"x0-max must be > 0, got {args.x0_max}")
+    _setup_jax()
+    from .sweep import summarize
+
+    csv_path, figs, rows = summarize(args.dir, out=args.out, x0_max=args.x0_max, formats=formats)
+    rep = _Reporter(quiet=args.quiet, progress=False)
+    n_ok = sum(r["status"] == "complete" for r in rows)
+    rep.log(f"jaxcrack summarize: {len(rows)} points ({n_ok} complete) -> {csv_path}")
+    for r in rows:
+        rep.log(
+            f"  {r['index']!s:>4} {r['hash']} {r['status']:8s} K={r['K']:g} G={r['G']:g} "
+            f"dgamma={r['dgamma']:g} Gamma={r['Gamma']:.4g} alpha'={r['alpha_prime']:.3f} "
+            f"+- {r['alpha_prime_err']:.3f}"
+        )
+    rep.log(f"figures: {', '.join(str(f) for f in figs if f.suffix == '.png') or figs}")
+    return 0
+
+
 def main(argv=None) -> int:
     """Entry point of the ``jaxcrack`` command; returns the exit code."""
     ap = build_parser()
@@ -765,6 +1023,8 @@ def main(argv=None) -> int:
         "plot": cmd_plot,
         "info": cmd_info,
         "demo": cmd_demo,
+        "sweep": cmd_sweep,
+        "summarize": cmd_summarize,
     }
     try:
         return handlers[args.command](args)
