@@ -162,20 +162,20 @@ def parse_seeds(value, where: str = "seeds") -> list[int]:
     elif isinstance(value, str):
         text = value.strip()
         try:
-            if ":" in text:
-                parts = [int(x) for x in text.split(":")]
-                if len(parts) not in (2, 3) or (len(parts) == 3 and parts[2] < 1):
-                    raise ValueError
-                out = list(range(*parts))
-                if not out or parts[0] < 0:
-                    raise SpecError(
-                        f"{where} range {text!r} is empty or negative; give START:STOP with "
-                        "0 <= START < STOP (STOP exclusive), e.g. 0:8"
-                    )
-            else:
-                out = [int(x) for x in text.split(",")]
+            parts = [int(x) for x in text.split(":" if ":" in text else ",")]
         except ValueError:
             raise SpecError(f"{where} must be {form}; got {value!r}") from None
+        if ":" not in text:
+            out = parts
+        elif len(parts) not in (2, 3) or (len(parts) == 3 and parts[2] < 1):
+            raise SpecError(f"{where} must be {form}; got {value!r}")
+        else:
+            out = list(range(*parts))
+            if not out or parts[0] < 0:
+                raise SpecError(
+                    f"{where} range {text!r} is empty or negative; give START:STOP with "
+                    "0 <= START < STOP (STOP exclusive), e.g. 0:8"
+                )
     elif isinstance(value, (list, tuple)):
         if not value:
             raise SpecError(f"{where} is an empty list; give at least one seed")
