@@ -57,6 +57,8 @@ __all__ = [
     "interface_masks",
     "most_unstable",
     "initial_state",
+    "initial_crack",
+    "check_initial_phi",
     "advance",
     "simulate",
     "simulate_batch",
@@ -362,9 +364,10 @@ def seed_shards(n_lanes: int, shard: bool | None = None) -> int:
     return max(1, min(n_dev, int(n_lanes)))
 
 
-def initial_state(lattice, gamma, params, p_index, *, start="onset"):
-    """The all-wet state at grid index ``p_index``: the uniaxial state of eq. (Ua)
-    (``start="onset"``) or the undeformed lattice (``start="zero"``)."""
+def initial_state(lattice, gamma, params, p_index, *, start="onset", phi=None):
+    """The state at grid index ``p_index`` before any event: the all-wet uniaxial state of
+    eq. (Ua) (``start="onset"``) or the undeformed lattice (``start="zero"``), with the dry
+    cells of ``phi`` (``(M,)`` 0/1 mask, default all wet; only with ``start="zero"``)."""
     p = p_index * params.dp
     if start == "onset":
         u = analytic.uniaxial_displacement(lattice, p, params.K, params.G, params.nu)
@@ -372,7 +375,7 @@ def initial_state(lattice, gamma, params, p_index, *, start="onset"):
         u = jnp.zeros((lattice.num_vertices, 2))
     return InvasionState(
         u=u,
-        phi=jnp.zeros(lattice.num_cells),
+        phi=jnp.zeros(lattice.num_cells) if phi is None else jnp.asarray(phi, dtype=jnp.float64),
         p_index=jnp.asarray(p_index, dtype=jnp.int64),
         n_events=jnp.array(0, dtype=jnp.int64),
         done=jnp.array(False),
@@ -522,6 +525,73 @@ def _validate_run(
         raise ValueError(f"start must be 'onset' or 'zero', got {start!r}")
 
 
+def check_initial_phi(initial_phi, lattice, start, p_max, resume, p_start=None):
+    """Validate an initial dry region: ``None`` or an ``(M,)`` mask of 0 and 1 (NumPy, float64).
+
+    An initial dry region (an initial crack, Sec. V C of the paper) needs ``start="zero"`` (the
+    uniaxial state of eq. (Ua) is not the relaxed state around it) and an explicit ``p_max``
+    (the pristine onset pressure no longer bounds the run). ``p_start`` (``>= 0``, at most
+    ``p_max``) is allowed only with it.
+    """
+    if initial_phi is None:
+        if p_start is not None:
+            raise ValueError("p_start is only used with initial_phi (an initial dry region)")
+        return None
+    if p_start is not None:
+        check_range("p_start", p_start, 0.0, np.inf, closed=(True, False))
+        if p_max is not None and p_start > p_max:
+            raise ValueError(f"p_start = {p_start:g} exceeds p_max = {p_max:g}")
+    if resume is not None:
+        raise ValueError("initial_phi cannot be combined with resume (the resume point has phi)")
+    phi = np.asarray(initial_phi, dtype=np.float64)
+    if phi.shape != (lattice.num_cells,):
+        raise ValueError(
+            f"initial_phi must have shape ({lattice.num_cells},) (one value per cell), "
+            f"got {phi.shape}"
+        )
+    if not np.all((phi == 0.0) | (phi == 1.0)):
+        raise ValueError("initial_phi must hold only 0 (wet) and 1 (dry)")
+    if phi.min() == 1.0:
+        raise ValueError("initial_phi marks every cell dry; nothing is left to invade")
+    if start != "zero":
+        raise ValueError(
+            f"initial_phi needs start='zero' (relax from the undeformed lattice), got {start!r}"
+        )
+    if p_max is None:
+        raise ValueError(
+            "initial_phi needs an explicit p_max: the pristine onset pressure does not bound a "
+            "run that starts with a dry region"
+        )
+    return phi
+
+
+def initial_crack(lattice: TriangularLattice, depth: float, y0: float | None = None):
+    """A straight initial crack: an ``(M,)`` float 0/1 mask of a one-cell-wide directed path.
+
+    The path starts at the top-surface cell nearest to ``y = y0`` (default the middle,
+    ``ny/2``) and steps each time to the deeper edge neighbour whose centroid lies nearest to
+    that vertical line, so it zigzags straight down like the one-dimensional paths of Fig. 8.
+    It keeps the cells whose centroid depth is below ``depth`` (lattice units,
+    ``0 < depth <= H``). Pass it as ``initial_phi`` to :func:`simulate`.
+    """
+    check_range("depth", depth, 0.0, lattice.H, closed=(False, True))
+    ny = lattice.ny
+    y0 = ny / 2.0 if y0 is None else float(y0)
+    x, y = lattice.centroids[:, 0], lattice.centroids[:, 1]
+    off = np.abs((y - y0 + ny / 2.0) % ny - ny / 2.0)
+    top = np.flatnonzero(lattice.top_cells)
+    m = int(top[np.argmin(off[top])])
+    phi = np.zeros(lattice.num_cells)
+    while x[m] < depth:
+        phi[m] = 1.0
+        nb = lattice.neighbors[m][lattice.neighbor_mask[m]]
+        nb = nb[x[nb] > x[m]]
+        if nb.size == 0:  # the bottom strip
+            break
+        m = int(nb[np.argmin(off[nb])])
+    return phi
+
+
 def _start_index(lattice, gamma_b, params, start):
     """Grid index to start from, shared by all lanes (the earliest lane's onset minus one)."""
     K, G, nu, dp = (float(params.K), float(params.G), params.nu, float(params.dp))
@@ -630,10 +700,13 @@ class Runner:
         start="onset",
         resume: ResumePoint | None = None,
         shard: bool | None = None,
+        initial_phi=None,
+        p_start=None,
     ):
         require_x64()
         if isinstance(lattice, TriangularLattice):
             gamma = check_gamma(gamma, lattice, batched=batched)
+            initial_phi = check_initial_phi(initial_phi, lattice, start, p_max, resume, p_start)
         gamma_b = np.asarray(gamma) if batched else np.asarray(gamma)[None]
         _validate_run(
             lattice,
@@ -660,7 +733,13 @@ class Runner:
         self.cfg = _Config(solver, float(gtol), maxiter)
         self.snapshot_every = snapshot_every
         self.on_nonconvergence = on_nonconvergence
-        self.onset_index = _start_index(lattice, gamma_b, params, start)
+        self.initial_phi = initial_phi
+        if initial_phi is None:
+            self.onset_index = _start_index(lattice, gamma_b, params, start)
+        else:
+            # A dry region can grow at pressures far below the pristine onset, and even where
+            # the hardness condition forbids the first invasion (paper, Sec. V C).
+            self.onset_index = int(round(float(p_start or 0.0) / float(params.dp)))
         self.dp = dp = float(params.dp)
         if p_max is None:
             p_onset = float(
@@ -701,7 +780,7 @@ class Runner:
         if resume is None:
             n0 = self.onset_index
             states = [
-                initial_state(lattice, gamma_j[b], params, n0, start=start)
+                initial_state(lattice, gamma_j[b], params, n0, start=start, phi=initial_phi)
                 for b in range(self._n_lanes)
             ]
             state = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
@@ -903,6 +982,8 @@ def _run(
     progress,
     start,
     shard=None,
+    initial_phi=None,
+    p_start=None,
 ):
     runner = Runner(
         lattice,
@@ -920,6 +1001,8 @@ def _run(
         on_nonconvergence=on_nonconvergence,
         start=start,
         shard=shard,
+        initial_phi=initial_phi,
+        p_start=p_start,
     )
     runner.warn_stacklevel = 4  # step -> _run -> simulate -> the user's call
     show = sys.stderr.isatty() if progress is None else bool(progress)
@@ -1024,6 +1107,13 @@ _DOC_ARGS = """
       start: ``"onset"`` (default) starts one grid step below the analytic onset of
         eq. (air invasion condition) from the exact uniaxial state; ``"zero"`` steps from
         ``p = 0``. Both give the same run.
+      initial_phi: ``(M,)`` 0/1 mask of cells dry from the start, e.g. an initial crack
+        (:func:`~jaxcrack.invasion.initial_crack`; paper, Sec. V C). Needs ``start="zero"``
+        and an explicit ``p_max``; the hardness condition is then not enforced, since a dry
+        region can grow where the first invasion cannot happen. Default: all wet.
+      p_start: with ``initial_phi`` only: relax the undeformed lattice at this pressure
+        (rounded to the grid ``n dp``) and go on from there; default 0. With ``p_max`` equal
+        to it the run stays at one pressure: it ends once no interface cell is unstable there.
 """
 
 
@@ -1043,6 +1133,8 @@ def simulate(
     on_nonconvergence="warn",
     progress=None,
     start="onset",
+    initial_phi=None,
+    p_start=None,
 ):
     """Run the drying invasion on one lattice until a stop condition holds.
 
@@ -1066,6 +1158,8 @@ def simulate(
         on_nonconvergence=on_nonconvergence,
         progress=progress,
         start=start,
+        initial_phi=initial_phi,
+        p_start=p_start,
     )[0]
 
 
@@ -1086,6 +1180,8 @@ def simulate_batch(
     progress=None,
     start="onset",
     shard=None,
+    initial_phi=None,
+    p_start=None,
 ):
     """Run ``B`` lanes (one per row of ``gammas`` ``(B, M)``) in lockstep with ``jax.vmap``.
 
@@ -1121,6 +1217,8 @@ def simulate_batch(
         progress=progress,
         start=start,
         shard=shard,
+        initial_phi=initial_phi,
+        p_start=p_start,
     )
 
 
