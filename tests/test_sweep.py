@@ -237,13 +237,16 @@ def spec_file(tmp_path_factory):
 @pytest.fixture(scope="module")
 def killed_and_rerun(spec_file, tmp_path_factory):
     """Sweep on a 2-worker LocalCluster, SIGKILL the driver once the first marker exists,
-    rerun. Returns (sweep dir, files of the points complete at the kill, rerun output)."""
+    rerun. Returns (sweep dir, files of the points complete at the kill, the seed directories
+    left unfinished by the kill, stdout of the rerun)."""
     out = tmp_path_factory.mktemp("killed") / "sweep"
     env = cli_env(tmp_path_factory)
     cmd = jaxcrack("sweep", str(spec_file), "--out", str(out), "--workers", "2", "-q")
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     t0 = time.monotonic()
-    while proc.poll() is None and not markers(out):
+    # kill once a point is complete and another one has a run directory (so there is a
+    # partial run to resume)
+    while proc.poll() is None and not (markers(out) and _unmarked_runs(out)):
         if time.monotonic() - t0 > 400:
             proc.kill()
             pytest.fail("the sweep completed no point")
@@ -261,9 +264,20 @@ def killed_and_rerun(spec_file, tmp_path_factory):
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and _locked(out):
         time.sleep(0.2)
+    partial = [d for d in _unmarked_runs(out) if jio.read_manifest(d)["status"] != "finished"]
+    assert partial  # a run killed midway
     rerun = subprocess.run(cmd[:-1], env=env, capture_output=True, text=True, timeout=600)
     assert rerun.returncode == 0, rerun.stderr
-    return out, kept, rerun.stdout
+    return out, kept, partial, rerun.stdout
+
+
+def _unmarked_runs(sweep_dir):
+    """Seed directories with a run.json in points that have no marker."""
+    return [
+        d
+        for d in sweep_dir.glob("points/*/seed-*")
+        if (d / "run.json").is_file() and not (d.parent / "complete.json").exists()
+    ]
 
 
 def _locked(sweep_dir):
@@ -293,14 +307,14 @@ def clean(spec_file, tmp_path_factory, killed_and_rerun):
 
 
 def test_rerun_skips_complete_points_and_equals_a_clean_sweep(killed_and_rerun, clean):
-    out, kept, stdout = killed_and_rerun
+    out, kept, partial, stdout = killed_and_rerun
     # the points complete before the kill were not recomputed: every file untouched
     for h, files in kept.items():
         assert tree_state(out / "points" / h) == files, h
     assert f"{len(kept)} skipped as already complete" in stdout
-    # a point killed midway was resumed (a second session in its run directory)
-    sessions = [len(jio.read_manifest(d)["sessions"]) for d in (out / "points").glob("*/seed-*")]
-    assert max(sessions) >= 2, sessions
+    # the runs killed midway were resumed (a second session in their run directories)
+    for d in partial:
+        assert len(jio.read_manifest(d)["sessions"]) >= 2, d
     # every point is complete and equal to the clean sweep: same directories, same events
     # (events.csv byte for byte: nothing appended twice), same final states
     assert len(markers(out)) == len(markers(clean)) == 4
@@ -326,8 +340,7 @@ def test_rerun_skips_complete_points_and_equals_a_clean_sweep(killed_and_rerun, 
     assert [p["index"] for p in listing["points"]] == [0, 1, 2, 3]
 
 
-def test_marker_contents_and_invalid_markers_are_redone(killed_and_rerun, clean, spec_file):
-    out, _, _ = killed_and_rerun
+def test_marker_contents_and_invalid_markers_are_redone(clean, spec_file):
     spec = sw.load_spec(spec_file)
     p = spec.points[0]
     pdir = sw.point_dir(clean, p)
@@ -360,7 +373,7 @@ def test_marker_contents_and_invalid_markers_are_redone(killed_and_rerun, clean,
 
 
 def test_point_index_runs_one_point_in_process(killed_and_rerun, spec_file, tmp_path, capsys):
-    out, _, _ = killed_and_rerun
+    out = killed_and_rerun[0]
     job = tmp_path / "job"
     assert cli.main(["sweep", str(spec_file), "--out", str(job), "--point-index", "2"]) == 0
     spec = sw.load_spec(spec_file)
@@ -378,7 +391,7 @@ def test_point_index_runs_one_point_in_process(killed_and_rerun, spec_file, tmp_
 
 
 def test_summarize_writes_every_column_and_both_figures(killed_and_rerun, tmp_path):
-    out, _, _ = killed_and_rerun
+    out = killed_and_rerun[0]
     assert cli.main(["summarize", str(out), "--out", str(tmp_path), "-q"]) == 0
     with open(tmp_path / "summary.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
@@ -397,3 +410,25 @@ def test_summarize_writes_every_column_and_both_figures(killed_and_rerun, tmp_pa
         png = tmp_path / "figures" / f"{name}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 1024
         assert (tmp_path / "figures" / f"{name}.pdf").is_file()
+
+
+def test_scheduler_attaches_to_a_running_cluster(killed_and_rerun, tmp_path, tmp_path_factory):
+    from distributed import LocalCluster
+
+    out = killed_and_rerun[0]
+    one = tmp_path / "one.toml"  # point 0 of SPEC, written another way: the same hash
+    one.write_text(
+        '[base]\nnx = 6\nny = 6\nsolver = "lbfgs"\nstop_depth = "none"\ncheckpoint_every = 4\n'
+        "[[points]]\nK = 10000\nmax_events = 3\nseeds = [0]\n"
+    )
+    env = {**sw.worker_env(), **{k: v for k, v in cli_env(tmp_path_factory).items() if "JAX" in k}}
+    res = tmp_path / "res"
+    with LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None, env=env
+    ) as cluster:
+        addr = cluster.scheduler_address
+        assert cli.main(["sweep", str(one), "--out", str(res), "--scheduler", addr, "-q"]) == 0
+        assert len(cluster.workers) == 1  # the sweep used the cluster and left it running
+    (m,) = markers(res)
+    theirs = out / "points" / m.parent.name / "seed-0" / "events.csv"
+    assert (m.parent / "seed-0" / "events.csv").read_bytes() == theirs.read_bytes()
