@@ -966,15 +966,23 @@ def cmd_sweep(args) -> int:
         )
         return 0 if done == len(states) else 1
     progress = (sys.stderr.isatty() and not args.quiet) if args.progress is None else args.progress
-    report = sw.run_sweep(
-        out,
-        spec,
-        scheduler=args.scheduler,
-        workers=args.workers,
-        retries=args.retries,
-        progress=progress,
-        log=rep.log,
-    )
+    try:
+        report = sw.run_sweep(
+            out,
+            spec,
+            scheduler=args.scheduler,
+            workers=args.workers,
+            retries=args.retries,
+            progress=progress,
+            log=rep.log,
+        )
+    except KeyboardInterrupt:
+        print(
+            "jaxcrack sweep: interrupted; complete points keep their markers and unfinished runs "
+            "their checkpoints. Rerun the same command to continue.",
+            file=sys.stderr,
+        )
+        return 130
     ran = report.complete - report.skipped
     line = (
         f"jaxcrack sweep: {report.complete} of {report.n_points} points complete ({ran} computed "

@@ -745,7 +745,13 @@ def write_listing(sweep_dir, spec: SweepSpec) -> None:
     data = _json_bytes(listing)
     f = sweep_dir / SWEEP_JSON
     if not (f.is_file() and f.read_bytes() == data):
-        _atomic_write(f, data)
+        try:
+            _atomic_write(f, data)
+        except FileNotFoundError:
+            # job-array tasks on other nodes may write the same listing at the same moment
+            # (and, with equal pids, the same temporary name); theirs is as good as ours
+            if not (f.is_file() and f.read_bytes() == data):
+                raise
 
 
 def prepare(sweep_dir, spec: SweepSpec) -> tuple[list[Point], list[Point], dict]:
