@@ -954,7 +954,9 @@ def cmd_sweep(args) -> int:
             warnings.simplefilter("always", RuntimeWarning)
             warnings.showwarning = _warning_printer(rep)
             for i in idx:
-                st = sw.run_point(out, spec, i, log=rep.log, should_stop=flag)
+                st = sw.run_point(
+                    out, spec, i, log=rep.log, should_stop=flag, callbacks=_callbacks(rep)
+                )
                 states.append(st)
                 if st == "interrupted":
                     return 128 + (flag.signum or signal.SIGINT)

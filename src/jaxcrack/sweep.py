@@ -628,9 +628,7 @@ def worker_env() -> dict:
     so that n single-threaded workers on n cores do not oversubscribe them."""
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_cpu_multi_thread_eigen" not in flags:
-        flags = (
-            flags + " --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-        ).strip()
+        flags = (flags + " --xla_cpu_multi_thread_eigen=false").strip()
     return {
         "JAX_ENABLE_X64": "1",
         "XLA_FLAGS": flags,
@@ -773,10 +771,13 @@ def prepare(sweep_dir, spec: SweepSpec) -> tuple[list[Point], list[Point], dict]
     return complete, pending, reasons
 
 
-def run_point(sweep_dir, spec: SweepSpec, index: int, *, log=print, should_stop=None) -> str:
+def run_point(
+    sweep_dir, spec: SweepSpec, index: int, *, log=print, should_stop=None, callbacks=None
+) -> str:
     """Run point ``index`` of ``spec`` in this process, seed after seed (``--point-index``, for
-    job arrays). Returns ``"skipped"`` (already complete), ``"complete"``, ``"failed"`` or
-    ``"interrupted"``."""
+    job arrays). ``should_stop`` and ``callbacks`` go to each run (see
+    :func:`jaxcrack.io.simulate_to_dir`). Returns ``"skipped"`` (already complete),
+    ``"complete"``, ``"failed"`` or ``"interrupted"``."""
     if not 0 <= index < len(spec.points):
         raise SpecError(
             f"point index {index} is out of range: {spec.source} has {len(spec.points)} points "
@@ -792,8 +793,15 @@ def run_point(sweep_dir, spec: SweepSpec, index: int, *, log=print, should_stop=
     if state == "invalid":
         log(f"point {index} [{p.hash}]: marker does not verify ({why}); redoing the point")
     for s in p.seeds:
+        log(f"point {index} [{p.hash}] seed {s} -> {pdir / seed_dir_name(s)}")
         r = run_seed(
-            pdir, p.params, s, spec.cadence, label=f"sweep:{p.hash}", should_stop=should_stop
+            pdir,
+            p.params,
+            s,
+            spec.cadence,
+            label=f"sweep:{p.hash}",
+            should_stop=should_stop,
+            callbacks=callbacks,
         )
         if r["status"] not in ("finished", "skipped"):
             log(f"point {index} [{p.hash}] seed {s}: {r['status']} {r.get('error') or ''}".rstrip())
