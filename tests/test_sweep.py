@@ -432,3 +432,17 @@ def test_scheduler_attaches_to_a_running_cluster(killed_and_rerun, tmp_path, tmp
     (m,) = markers(res)
     theirs = out / "points" / m.parent.name / "seed-0" / "events.csv"
     assert (m.parent / "seed-0" / "events.csv").read_bytes() == theirs.read_bytes()
+
+
+def test_help_of_sweep_and_summarize(capsys):
+    for cmd, flags in (
+        ("sweep", ("--scheduler", "--workers", "--point-index", "--serial", "--dry-run")),
+        ("summarize", ("--x0-max", "--formats")),
+        ("run", ("--seeds",)),
+    ):
+        with pytest.raises(SystemExit) as e:
+            cli.main([cmd, "--help"])
+        assert e.value.code == 0
+        text = capsys.readouterr().out
+        assert f"usage: jaxcrack {cmd}" in text
+        assert all(f in text for f in flags), cmd
