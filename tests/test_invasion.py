@@ -147,7 +147,7 @@ def test_no_retrace_when_cells_flip():
     prm = jc.Params(1e4, 1e3, 1e-3)
     jc.simulate(lat, jc.random_gamma(0, lat, 1e-3), prm, max_events=6, progress=False)
     cfg = invasion._Config("auto", jc.relax.__kwdefaults__["gtol"], None)
-    step = invasion._compiled_advance(lat, cfg, False)
+    step = invasion._compiled_advance(lat, cfg, False, 1)  # one device, no shards
     assert step._cache_size() == 1
     jc.simulate(
         lat, jc.random_gamma(1, lat, 1e-3), jc.Params(2e4, 1e3, 1e-3), max_events=6, progress=False

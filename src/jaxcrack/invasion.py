@@ -739,7 +739,7 @@ class Runner:
         else:
             # A dry region can grow at pressures far below the pristine onset, and even where
             # the hardness condition forbids the first invasion (paper, Sec. V C).
-            self.onset_index = int(round(float(p_start or 0.0) / float(params.dp)))
+            self.onset_index = int(np.floor(float(p_start or 0.0) / float(params.dp) + 1e-9))
         self.dp = dp = float(params.dp)
         if p_max is None:
             p_onset = float(
@@ -1112,7 +1112,7 @@ _DOC_ARGS = """
         and an explicit ``p_max``; the hardness condition is then not enforced, since a dry
         region can grow where the first invasion cannot happen. Default: all wet.
       p_start: with ``initial_phi`` only: relax the undeformed lattice at this pressure
-        (rounded to the grid ``n dp``) and go on from there; default 0. With ``p_max`` equal
+        (rounded down to the grid ``n dp``, as ``p_max`` is) and go on from there; default 0. With ``p_max`` equal
         to it the run stays at one pressure: it ends once no interface cell is unstable there.
 """
 

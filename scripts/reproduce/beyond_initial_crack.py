@@ -1,0 +1,232 @@
+#!/usr/bin/env python
+"""Beyond the paper: the smallest cracking pressure of a layer with an initial crack.
+
+Sec. V C of the paper argues that a layer holding an initial crack of length ``L`` can be
+divided at pressures far below the onset of a pristine layer, and, for ``p << 1``, estimates the
+smallest such pressure as ``p* = (K^(1/nu) gamma_D(inf) / (g_nu(G/K) L))^(nu/(nu+1))``
+(:func:`jaxcrack.analytic.crack_pressure_thick_layer`), hence ``p* ~ H^(-nu/(nu+1))`` when ``L``
+is a fixed fraction of the thickness ``H``.
+
+Protocol (one lattice size ``nx x 2 nx``, so the periodic images of the crack are two depths
+apart): the initial crack is a one-cell-wide directed path down to half the thickness
+(:func:`jaxcrack.invasion.initial_crack`, ``L = H/2``). At a fixed pressure ``p`` the undeformed
+lattice is relaxed and the flip rule applied until no interface cell is unstable
+(``p_start = p_max = p``). The outcome is *divides* when a dry cell reaches 90 % of the depth,
+*arrested* when the crack stops inside the layer and *heals* when every crack cell re-wets. A
+bisection in ``log p`` on the fixed bracket ``[0.1, 5]`` gives ``p*`` (7 steps at the small
+scale: 3 % wide); the
+exponent is the least-squares slope of ``log p*`` against ``log H``, done for ``nu = 2`` and
+``nu = 3/2`` (Hertz). The layers are soft (``K = G = 1``, below the hardness condition of a
+pristine layer, which never cracks) so that ``p*`` stays below 1 on these small lattices.
+
+Usage::
+
+    python scripts/reproduce/beyond_initial_crack.py --scale small
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+import warnings
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import common  # noqa: E402
+import numpy as np  # noqa: E402
+
+import jaxcrack as jc  # noqa: E402
+from jaxcrack import analytic  # noqa: E402
+from jaxcrack.invasion import initial_crack  # noqa: E402
+
+NAME = "beyond_initial_crack"
+K = G = 1.0
+DGAMMA = 1e-3
+CRACK_FRACTION = 0.5  # initial crack depth L / H
+DIVIDES_AT = 0.9  # X_max that counts as dividing the layer
+P_BRACKET = (0.1, 5.0)
+
+SCALES = {
+    # sizes nx (ny = 2 nx), nu values, bisection steps after the bracket
+    "smoke": dict(nx=(5, 6), nus=(2.0,), steps=2),
+    "small": dict(nx=(9, 13, 17, 21), nus=(2.0, 1.5), steps=7),
+    "paper": dict(nx=(9, 13, 17, 25, 33, 49, 65), nus=(2.0, 1.5), steps=10),
+}
+
+
+def outcome_at(lat, gamma, phi0, p, nu, dp):
+    """Relax the cracked layer at fixed ``p`` and flip until stable: one run's record."""
+    prm = jc.Params(K, G, DGAMMA, nu=nu, dp=dp)
+    t = time.time()
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        res = jc.simulate(
+            lat,
+            gamma,
+            prm,
+            initial_phi=phi0,
+            start="zero",
+            p_start=p,
+            p_max=p,
+            max_events=8 * lat.nx,
+            progress=False,
+        )
+    x_dry = lat.centroids[res.phi > 0.5, 0]
+    depth = float(x_dry.max() / lat.H) if x_dry.size else 0.0
+    if depth >= DIVIDES_AT:
+        kind = "divides"
+    elif x_dry.size == 0:
+        kind = "heals"
+    else:
+        kind = "arrested"
+    conv = res.events.converged & res.events.p_steps_converged
+    return dict(
+        p=float(res.p),
+        outcome=kind,
+        depth=depth,
+        events=int(res.n_events),
+        rewetted=int(np.sum(res.events.dry == 0)),
+        nonconverged=int(np.sum(~conv)),
+        warnings=sum(1 for x in w if "converge" in str(x.message).lower()),
+        stop_reason=res.stop_reason,
+        wall_s=time.time() - t,
+    )
+
+
+def threshold(nx, nu, steps, args):
+    """Bisection in ``log p`` for the smallest dividing pressure of an ``nx x 2nx`` layer."""
+    lat = jc.TriangularLattice(nx, 2 * nx)
+    gamma = jc.random_gamma(0, lat, DGAMMA)
+    phi0 = initial_crack(lat, CRACK_FRACTION * lat.H)
+    L = CRACK_FRACTION * lat.H
+    pred = float(analytic.crack_pressure_thick_layer(K, G, L, nu=nu))
+    dp = 1e-5  # the grid only rounds p_start; the runs stay at one pressure
+    runs = []
+
+    def test(p):
+        r = outcome_at(lat, gamma, phi0, p, nu, dp)
+        runs.append(r)
+        print(
+            f"  nx={nx} nu={nu:g} p={p:.4f}: {r['outcome']} (depth {r['depth']:.2f}, "
+            f"{r['events']} events, {r['nonconverged']} not converged, {r['wall_s']:.0f} s)",
+            flush=True,
+        )
+        return r["outcome"] == "divides"
+
+    # The bracket and the bisection are fixed in absolute p, not placed around the prediction:
+    # a bracket scaled with the prediction would hand its H-dependence to the measurement.
+    lo, hi = P_BRACKET
+    if test(lo):
+        raise RuntimeError(f"nx={nx}, nu={nu}: the crack already divides at p = {lo}")
+    if not test(hi):
+        raise RuntimeError(f"nx={nx}, nu={nu}: the crack does not divide even at p = {hi}")
+    for _ in range(steps):
+        mid = math.sqrt(lo * hi)
+        if test(mid):
+            hi = mid
+        else:
+            lo = mid
+    return dict(
+        nx=nx,
+        ny=2 * nx,
+        H=lat.H,
+        L=L,
+        crack_cells=int(phi0.sum()),
+        nu=nu,
+        p_lo=lo,
+        p_hi=hi,
+        p_star=math.sqrt(lo * hi),
+        p_pred=pred,
+        runs=runs,
+    )
+
+
+def fit_exponent(rows):
+    H = np.array([r["H"] for r in rows])
+    p = np.array([r["p_star"] for r in rows])
+    if len(rows) < 2:
+        return float("nan"), float("nan")
+    A = np.vstack([np.log(H), np.ones_like(H)]).T
+    coef, res, *_ = np.linalg.lstsq(A, np.log(p), rcond=None)
+    n = len(rows)
+    if n > 2:
+        s2 = float(np.sum((np.log(p) - A @ coef) ** 2)) / (n - 2)
+        err = math.sqrt(s2 / float(np.sum((np.log(H) - np.log(H).mean()) ** 2)))
+    else:
+        err = float("nan")
+    return float(coef[0]), err
+
+
+def plot(args, by_nu):
+    fig = common.figure((5.0, 3.8))
+    ax = fig.add_subplot()
+    for (nu, rows), mk in zip(by_nu.items(), "os^", strict=False):
+        H = np.array([r["H"] for r in rows])
+        p = np.array([r["p_star"] for r in rows])
+        lo = p - np.array([r["p_lo"] for r in rows])
+        hi = np.array([r["p_hi"] for r in rows]) - p
+        pred = np.array([r["p_pred"] for r in rows])
+        (line,) = ax.plot(H, pred, "--", lw=1)
+        ax.errorbar(
+            H,
+            p,
+            yerr=[lo, hi],
+            fmt=mk,
+            color=line.get_color(),
+            capsize=2,
+            label=rf"$\nu={nu:g}$: measured (slope {rows[0]['slope']:.2f}); "
+            rf"-- Sec. V C ($-{nu:g}/({nu:g}+1)={-nu / (nu + 1):.2f}$)",
+        )
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("layer thickness $H$")
+    ax.set_ylabel(r"smallest dividing pressure $\tilde p^*$")
+    ax.set_title(rf"initial crack $L=H/2$, $\tilde K=\tilde G={K:g}$", fontsize=9)
+    ax.legend(fontsize=6.5)
+    return fig
+
+
+def main(argv=None):
+    args = common.parse(__doc__.split("\n\n")[0], argv)
+    t0 = time.time()
+    cfg = SCALES[args.scale]
+    by_nu = {}
+    for nu in cfg["nus"]:
+        rows = [threshold(nx, nu, cfg["steps"], args) for nx in cfg["nx"]]
+        slope, err = fit_exponent(rows)
+        for r in rows:
+            r["slope"], r["slope_err"] = slope, err
+        by_nu[nu] = rows
+    fig = plot(args, by_nu)
+    common.write_png(args, NAME, fig)
+    summary = {
+        str(nu): dict(
+            slope=rows[0]["slope"],
+            slope_err=rows[0]["slope_err"],
+            predicted_slope=-nu / (nu + 1),
+            p_star_over_pred=[r["p_star"] / r["p_pred"] for r in rows],
+        )
+        for nu, rows in by_nu.items()
+    }
+    data = dict(
+        K=K,
+        G=G,
+        dgamma=DGAMMA,
+        crack_fraction=CRACK_FRACTION,
+        divides_at=DIVIDES_AT,
+        summary=summary,
+        rows={str(nu): rows for nu, rows in by_nu.items()},
+    )
+    common.write_json(args, NAME, data, t0)
+    for nu, s in summary.items():
+        print(
+            f"nu={nu}: slope {s['slope']:.3f} +- {s['slope_err']:.3f} "
+            f"(Sec. V C: {s['predicted_slope']:.3f}); p*/pred {np.round(s['p_star_over_pred'], 3)}"
+        )
+    return data
+
+
+if __name__ == "__main__":
+    main()
