@@ -194,7 +194,7 @@ def run(args, *, n, K, G, dgamma, seed=0, snapshot_every=None, **stops):
             jc.Params(K, G, dgamma),
             snapshot_every=snapshot_every,
             on_nonconvergence="warn",
-            progress=False,
+            progress=bool(getattr(args, "progress", False)),
             **stops,
         )
     res.wall_s = time.time() - t

@@ -33,7 +33,7 @@ K, G, DGAMMA = 1e5, 2e4, 1e-3
 SNAP_AT = (1.19, 2.79)  # (p-1)/dgamma of the paper's snapshots
 P_END = 3.2  # run until (p-1)/dgamma exceeds this
 CONFIG = {
-    "smoke": dict(n=6, max_events=40, snapshot_every=1),
+    "smoke": dict(n=6, max_events=20, snapshot_every=1),
     "small": dict(n=40, max_events=1500, snapshot_every=2),
     "paper": dict(n=80, max_events=6000, snapshot_every=5),
 }

@@ -72,10 +72,13 @@ def main(argv=None):
 
     from jaxcrack.plot import cell_polygons
 
-    ins = ax.inset_axes([0.45, 0.12, 0.5, 0.42])
+    ins = ax.inset_axes([0.42, 0.1, 0.55, 0.45])
     polys = cell_polygons(lat)
     depth = max(int(np.ceil(len(path) / 2)) + 2, 3)
-    keep = lat.centroids[:, 0] < depth * np.sqrt(3) / 2
+    yc = polys[path, :, 0].mean(axis=1)
+    y0, y1 = float(yc.min()) - 6.0, float(yc.max()) + 6.0
+    cy = polys[:, :, 0].mean(axis=1)
+    keep = (lat.centroids[:, 0] < depth * np.sqrt(3) / 2) & (cy > y0 - 1) & (cy < y1 + 1)
     g0 = np.asarray(gammas[0])
     ins.add_collection(
         PolyCollection(
@@ -83,9 +86,9 @@ def main(argv=None):
         )
     )
     ins.add_collection(
-        PolyCollection(polys[path], facecolors="none", edgecolors="tab:red", linewidths=1.2)
+        PolyCollection(polys[path], facecolors="none", edgecolors="tab:red", linewidths=1.5)
     )
-    ins.set_xlim(-0.5, lat.ny + 0.5)
+    ins.set_xlim(y0, y1)
     ins.set_ylim(depth * np.sqrt(3) / 2, 0)
     ins.set_aspect("equal")
     ins.set_xticks([])

@@ -1,0 +1,140 @@
+"""The reproduction scripts (scripts/reproduce, issue #6) at the hidden ``--scale smoke``."""
+
+import importlib
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import jaxcrack as jc
+
+HERE = Path(__file__).resolve().parent
+SCRIPTS = HERE.parent / "scripts" / "reproduce"
+sys.path.insert(0, str(SCRIPTS))
+
+FIGS = {
+    "fig2_drying": ("lattice", "onset", "percolation", "run", "snapshots"),
+    "fig3_KG_snapshots": ("panels", "g0_check"),
+    "fig4_dgamma_snapshots": ("panels",),
+    "fig5_delta_x": ("curves",),
+    "fig6_alpha_vs_invG": ("points", "transition", "onset_check"),
+    "fig7_alpha_vs_Gamma": ("points", "transition", "source"),
+    "fig8_L_over_c": ("L", "c_mean", "L_over_c", "min_L_over_c", "argmin_L"),
+}
+COMMON_KEYS = ("figure", "scale", "wall_s", "machine")
+
+
+def _mod(name):
+    return importlib.import_module(name)
+
+
+def _finite(x):
+    return x is not None and isinstance(x, (int, float)) and math.isfinite(x)
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    """Every script once, in run_all's order, into one output folder (sharing the run cache)."""
+    out = tmp_path_factory.mktemp("repro")
+    run_all = _mod("run_all")
+    data = {}
+    for name in run_all.ORDER:
+        data[name] = _mod(name).main(["--scale", "smoke", "--out", str(out), "--no-progress"])
+    return out, data
+
+
+@pytest.mark.parametrize("name", sorted(FIGS))
+def test_writes_png_and_json(smoke, name):
+    out, _ = smoke
+    png = out / f"{name}.png"
+    assert png.exists() and 1000 < png.stat().st_size < 300_000
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    d = json.loads((out / f"{name}.json").read_text())
+    for key in FIGS[name] + COMMON_KEYS:
+        assert key in d, key
+    assert d["figure"] == name and d["scale"] == "smoke"
+    assert _finite(d["wall_s"]) and d["wall_s"] >= 0
+    assert d["machine"]["jax"] == __import__("jax").__version__
+
+
+def test_fig8_L_over_c(smoke):
+    out, _ = smoke
+    d = json.loads((out / "fig8_L_over_c.json").read_text())
+    n = d["lattice"][0]
+    assert len(d["L"]) == len(d["c_mean"]) == 2 * (n - 1)
+    ratio = np.array(d["L_over_c"], dtype=float)
+    assert np.all(np.isfinite(ratio)) and np.all(ratio > 0)
+    assert _finite(d["min_L_over_c"]) and d["min_L_over_c"] > 0
+    assert d["min_L_over_c"] == pytest.approx(ratio.min())
+    # c(L) of uniform gamma lies in [0, 2]; the inset path has the requested length.
+    c = np.array(d["c_mean"])
+    assert np.all((c >= 0) & (c <= 2))
+    assert 1 <= len(d["inset_path"]) <= 2 * (n - 1)
+
+
+def test_fig2_first_flip_at_analytic_onset(smoke):
+    """eq. (air invasion condition): the first flip is on the first grid pressure past the
+    analytic onset of this lattice's smallest surface gamma."""
+    out, _ = smoke
+    d = json.loads((out / "fig2_drying.json").read_text())
+    on = d["onset"]
+    assert 0.0 <= on["diff_in_dp"] < 1.0
+    assert on["p_first_flip"] > 1.0 - d["dgamma"]  # shrinkage delays invasion beyond IP's onset
+    assert _finite(d["percolation"]["ip_dry_fraction"])
+    assert d["run"]["n_events"] > 0
+
+
+def test_fig3_G0_is_invasion_percolation(smoke):
+    out, _ = smoke
+    d = json.loads((out / "fig3_KG_snapshots.json").read_text())
+    assert len(d["panels"]) == 9
+    for p in d["panels"]:
+        assert p["n_events"] > 0 and _finite(p["Gamma"]) and p["Gamma"] > 0
+        assert 0.0 <= p["nonconverged_fraction"] <= 1.0
+    for row in d["g0_check"]:
+        assert row["events"] > 0
+        assert row["identical"] and row["identical_prefix"] == row["events"]
+        assert row["all_drying"]
+
+
+def test_fig6_fig7_share_the_sweep(smoke):
+    out, data = smoke
+    d6 = json.loads((out / "fig6_alpha_vs_invG.json").read_text())
+    d7 = json.loads((out / "fig7_alpha_vs_Gamma.json").read_text())
+    assert d7["source"].startswith("read from")
+    assert [p["alpha_prime"] for p in d6["points"]] == [p["alpha_prime"] for p in d7["points"]]
+    for p in d6["points"]:
+        assert _finite(p["alpha_prime"]) and _finite(p["Gamma"])
+    oc = d6["onset_check"]
+    assert oc["runs"] > 0 and 0.0 <= oc["max_abs_diff_in_dp"] < 1.0
+    assert oc["first_cell_is_min_gamma_top_all"]
+    d5 = json.loads((out / "fig5_delta_x.json").read_text())
+    assert all(_finite(c["alpha_prime"]) for c in d5["curves"])
+
+
+def test_fig7_recomputes_without_fig6_json(tmp_path):
+    d = _mod("fig7_alpha_vs_Gamma").main(["--scale", "smoke", "--out", str(tmp_path)])
+    assert d["source"].startswith("recomputed")
+    assert (tmp_path / "fig7_alpha_vs_Gamma.png").exists()
+
+
+def test_plain_ip_matches_the_test_suite_reference():
+    """The script's heap IP and tests/test_invasion.py's frontier IP give the same order."""
+    from test_invasion import plain_invasion_percolation as reference
+
+    common = _mod("common")
+    lat = jc.TriangularLattice(7, 9)
+    gamma = np.asarray(jc.random_gamma(5, lat, 0.1))
+    ours = common.plain_invasion_percolation(lat, gamma, 60)
+    assert ours.tolist() == reference(lat, gamma, 60)
+    assert common.plain_invasion_percolation(lat, gamma).size == lat.num_cells
+
+
+def test_bad_scale_is_an_argparse_error(capsys):
+    with pytest.raises(SystemExit) as e:
+        _mod("fig8_L_over_c").main(["--scale", "huge"])
+    assert e.value.code == 2
+    assert "invalid choice" in capsys.readouterr().err
