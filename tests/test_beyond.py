@@ -31,7 +31,7 @@ def test_exponent_fit_recovers_a_power_law():
 def test_bracket_is_fixed_not_scaled_with_the_prediction():
     # A bracket placed around the prediction would hand its H-dependence to the measurement.
     bic = importlib.import_module("beyond_initial_crack")
-    assert bic.P_BRACKET == (0.1, 5.0)
+    assert bic.P_BRACKET == (0.25, 2.5)
     assert set(bic.SCALES) == {"smoke", "small", "paper"}
 
 

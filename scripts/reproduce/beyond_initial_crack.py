@@ -13,8 +13,8 @@ apart): the initial crack is a one-cell-wide directed path down to half the thic
 lattice is relaxed and the flip rule applied until no interface cell is unstable
 (``p_start = p_max = p``). The outcome is *divides* when a dry cell reaches 90 % of the depth,
 *arrested* when the crack stops inside the layer and *heals* when every crack cell re-wets. A
-bisection in ``log p`` on the fixed bracket ``[0.1, 5]`` gives ``p*`` (7 steps at the small
-scale: 3 % wide); the
+bisection in ``log p`` on the fixed bracket ``[0.25, 2.5]`` gives ``p*`` (7 steps at the small
+scale: 2.5 % wide); the
 exponent is the least-squares slope of ``log p*`` against ``log H``, done for ``nu = 2`` and
 ``nu = 3/2`` (Hertz). The layers are soft (``K = G = 1``, below the hardness condition of a
 pristine layer, which never cracks) so that ``p*`` stays below 1 on these small lattices.
@@ -26,6 +26,7 @@ Usage::
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 import time
@@ -46,12 +47,12 @@ K = G = 1.0
 DGAMMA = 1e-3
 CRACK_FRACTION = 0.5  # initial crack depth L / H
 DIVIDES_AT = 0.9  # X_max that counts as dividing the layer
-P_BRACKET = (0.1, 5.0)
+P_BRACKET = (0.25, 2.5)
 
 SCALES = {
     # sizes nx (ny = 2 nx), nu values, bisection steps after the bracket
     "smoke": dict(nx=(5, 6), nus=(2.0,), steps=2),
-    "small": dict(nx=(9, 13, 17, 21), nus=(2.0, 1.5), steps=7),
+    "small": dict(nx=(9, 13, 17), nus=(2.0, 1.5), steps=7),
     "paper": dict(nx=(9, 13, 17, 25, 33, 49, 65), nus=(2.0, 1.5), steps=10),
 }
 
@@ -106,7 +107,15 @@ def threshold(nx, nu, steps, args):
     runs = []
 
     def test(p):
-        r = outcome_at(lat, gamma, phi0, p, nu, dp)
+        # Each outcome is cached: a stopped study picks up where it was.
+        key = f"nx{nx}-nu{nu:g}-p{p!r}-K{K:g}-G{G:g}-dg{DGAMMA:g}-L{CRACK_FRACTION:g}"
+        cache = args.out / ".cache" / f"{NAME}-{key}.json"
+        if cache.exists() and not args.no_cache:
+            r = json.loads(cache.read_text())
+        else:
+            r = outcome_at(lat, gamma, phi0, p, nu, dp)
+            cache.parent.mkdir(parents=True, exist_ok=True)
+            cache.write_text(json.dumps(r))
         runs.append(r)
         print(
             f"  nx={nx} nu={nu:g} p={p:.4f}: {r['outcome']} (depth {r['depth']:.2f}, "
