@@ -318,10 +318,18 @@ def first_per_x0_mean(results):
     return X0, X1
 
 
-def alpha_of(results, x0_max=1.0):
+def alpha_of(results, x0_max=1.0, weighted=True):
     """``alpha'`` of the seed-averaged ``Delta X(X_0)`` (fit on ``X_0 < x0_max``) and the spread
-    over seeds: ``(alpha, stderr_of_fit, per_seed_list)``; NaN where a fit has < 2 points."""
+    over seeds: ``(alpha, stderr_of_fit, per_seed_list)``; NaN where a fit has < 2 points.
+
+    ``weighted=False`` uses the moments as printed in the paper, without the cell area
+    (``X_k / dV``; then ``X_0 < 1`` means fewer than ``Ny`` dry cells) -- a diagnostic of how
+    much ``alpha'`` depends on that convention."""
     X0, X1 = first_per_x0_mean(results)
+    if not weighted:
+        dV = results[0].lattice.dV
+        X0, X1 = X0 / dV, X1 / dV
+        return _alpha_unweighted(results, X0, X1, x0_max, dV)
     DX = np.asarray(jc.delta_x(X0, X1))
     try:
         a, err = jc.alpha_prime(X0, DX, x0_max=x0_max)
@@ -334,6 +342,21 @@ def alpha_of(results, x0_max=1.0):
             per.append(jc.alpha_prime(x0, np.asarray(jc.delta_x(x0, x1)), x0_max=x0_max)[0])
         except ValueError:
             per.append(float("nan"))
+    return a, err, per
+
+
+def _alpha_unweighted(results, X0, X1, x0_max, dV):
+    def fit(x0, x1):
+        try:
+            return jc.alpha_prime(x0, np.asarray(jc.delta_x(x0, x1)), x0_max=x0_max)
+        except ValueError:
+            return float("nan"), float("nan")
+
+    a, err = fit(X0, X1)
+    per = []
+    for r in results:
+        x0, x1 = first_per_x0_mean([r])
+        per.append(fit(x0 / dV, x1 / dV)[0])
     return a, err, per
 
 

@@ -119,6 +119,7 @@ def sweep(args):
         by_point[(K, G, dg)] = runs
         a, err, per = common.alpha_of(runs)
         per = np.asarray(per, dtype=float)
+        a_unw = common.alpha_of(runs, weighted=False)[0]
         rows.append(
             {
                 "K": K,
@@ -131,6 +132,7 @@ def sweep(args):
                 "alpha_fit_stderr": err,
                 "alpha_seed_std": float(np.nanstd(per)) if np.isfinite(per).any() else None,
                 "alpha_per_seed": per,
+                "alpha_prime_unweighted_moments": a_unw,
                 "seeds": len(runs),
                 "events_mean": float(np.mean([r.n_events for r in runs])),
                 "stop_reasons": sorted({r.stop_reason for r in runs}),
@@ -144,14 +146,15 @@ def sweep(args):
     return cfg, rows, onset, by_point
 
 
-def transition(rows, level=0.75):
+def transition(rows, level=0.75, key="alpha_prime"):
     """Where alpha' crosses ``level``: per (K, dgamma) series (log-linear interpolation in
     Gamma), and one pooled threshold Gamma* that best separates alpha' > level (Gamma < Gamma*)
     from alpha' < level over all points."""
     series = {}
     for r in rows:
-        if r["alpha_prime"] is not None and np.isfinite(r["alpha_prime"]):
-            series.setdefault((r["K"], r["dgamma"]), []).append((r["Gamma"], r["alpha_prime"]))
+        a = r.get(key)
+        if a is not None and np.isfinite(a):
+            series.setdefault((r["K"], r["dgamma"]), []).append((r["Gamma"], a))
     per = []
     for (K, dg), pts in sorted(series.items()):
         pts.sort()
@@ -175,27 +178,24 @@ def transition(rows, level=0.75):
     return {"level": level, "per_series": per, "pooled": best}
 
 
-def plot_alpha(args, name, rows, xkey, xlabel, title, vline=None):
-    fig = common.figure((5.8, 4.4))
-    ax = fig.add_subplot()
+def _draw_alpha(ax, rows, xkey, key, err_key, vline):
     for dg in sorted({r["dgamma"] for r in rows}):
         for K in sorted({r["K"] for r in rows}):
             sel = sorted(
                 (r for r in rows if r["K"] == K and r["dgamma"] == dg), key=lambda r: r[xkey]
             )
             x = np.array([r[xkey] for r in sel])
-            y = np.array(
-                [np.nan if r["alpha_prime"] is None else r["alpha_prime"] for r in sel], float
-            )
+            y = np.array([np.nan if r.get(key) is None else r[key] for r in sel], float)
             e = np.array(
-                [np.nan if r["alpha_seed_std"] is None else r["alpha_seed_std"] for r in sel], float
+                [np.nan if err_key is None or r.get(err_key) is None else r[err_key] for r in sel],
+                float,
             )
             filled = dg == min(r["dgamma"] for r in rows)
             c = COLORS.get(K, "k")
             ax.errorbar(
                 x,
                 y,
-                yerr=np.nan_to_num(e),
+                yerr=np.nan_to_num(e) if err_key else None,
                 fmt=MARKERS.get(dg, "d") + "-",
                 color=c,
                 mfc=c if filled else "white",
@@ -211,11 +211,32 @@ def plot_alpha(args, name, rows, xkey, xlabel, title, vline=None):
             vline, color="tab:blue", ls="--", lw=1, label=rf"paper: $\Gamma \simeq {vline:g}$"
         )
     ax.set_xscale("log")
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(r"$\alpha'$ (fit of $\Delta X \propto X_0^{\alpha'}$, $X_0<1$)")
+    ax.set_ylim(0.2, 1.15)
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7, loc="best")
-    ax.set_title(title, fontsize=9)
+
+
+def midlevel(rows, key="alpha_prime", gamma_min=100.0):
+    """Half-way between the measured IP-like plateau (median alpha' of the points with
+    Gamma > gamma_min) and 1 (cracklike): the transition level when the IP-like alpha' is not
+    0.5."""
+    low = [r[key] for r in rows if r["Gamma"] > gamma_min and r.get(key) is not None]
+    return float(0.5 * (np.median(low) + 1.0)) if low else 0.75
+
+
+def plot_alpha(args, name, rows, xkey, xlabel, title, vline=None):
+    """Two panels: alpha' from the area-weighted moments (jaxcrack's convention, error bars =
+    spread of single-seed fits) and from the moments as printed in the paper (no dV)."""
+    fig = common.figure((10.5, 4.4))
+    a1, a2 = fig.subplots(1, 2, sharey=True)
+    _draw_alpha(a1, rows, xkey, "alpha_prime", "alpha_seed_std", vline)
+    _draw_alpha(a2, rows, xkey, "alpha_prime_unweighted_moments", None, vline)
+    a1.set_ylabel(r"$\alpha'$ (fit of $\Delta X \propto X_0^{\alpha'}$, $X_0<1$)")
+    a1.set_title("area-weighted moments (jaxcrack convention)", fontsize=9)
+    a2.set_title(r"moments as printed, $X_k=\sum x^k\phi/N_y$ (no $dV$)", fontsize=9)
+    for ax in (a1, a2):
+        ax.set_xlabel(xlabel)
+    a2.legend(fontsize=7, loc="best")
+    fig.suptitle(title, fontsize=9)
     return common.write_png(args, name, fig)
 
 
@@ -240,6 +261,8 @@ def main(argv=None):
         "fit_window": "0 < X_0 < 1 (area-weighted moments)",
         "points": rows,
         "transition": transition(rows),
+        "transition_unweighted_moments": transition(rows, key="alpha_prime_unweighted_moments"),
+        "transition_midlevel": transition(rows, level=midlevel(rows)),
         "onset_check": {
             "runs": len(onset),
             "max_abs_diff_in_dp": float(np.max(np.abs(diffs))) if diffs.size else None,

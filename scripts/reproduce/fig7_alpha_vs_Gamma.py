@@ -50,7 +50,17 @@ def main(argv=None):
         vline=10.0,
     )
     tr = fig6.transition(rows)
-    data = {"lattice": [n, n], "seeds": seeds, "source": source, "points": rows, "transition": tr}
+    data = {
+        "lattice": [n, n],
+        "seeds": seeds,
+        "source": source,
+        "points": rows,
+        "transition": tr,
+        "transition_unweighted_moments": fig6.transition(
+            rows, key="alpha_prime_unweighted_moments"
+        ),
+        "transition_midlevel": fig6.transition(rows, level=fig6.midlevel(rows)),
+    }
     common.write_json(args, NAME, data, t0.t0)
     print(f"{NAME}: pooled transition {tr['pooled']} ({t0():.1f} s)")
     return data
