@@ -148,9 +148,28 @@ def write_json(args, name: str, data: dict, t0: float) -> Path:
     return path
 
 
-def write_png(args, name: str, fig) -> Path:
+def write_png(args, name: str, fig, max_bytes: int = 280_000) -> Path:
+    """Save ``fig`` at ``DPI``. Snapshot grids (thousands of shaded triangles) can exceed
+    ``max_bytes``; those are stored with a 64-colour palette, at a lower resolution if needed."""
+    import io
+
     path = args.out / f"{name}.png"
-    fig.savefig(path, format="png", dpi=DPI)
+    for dpi in (DPI, 95, 80, 65):
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=dpi)
+        data = buf.getvalue()
+        if len(data) <= max_bytes:
+            break
+        from PIL import Image
+
+        buf.seek(0)
+        img = Image.open(buf).convert("RGB").quantize(colors=64, method=Image.Quantize.MEDIANCUT)
+        out = io.BytesIO()
+        img.save(out, format="PNG", optimize=True)
+        data = out.getvalue()
+        if len(data) <= max_bytes:
+            break
+    path.write_bytes(data)
     return path
 
 

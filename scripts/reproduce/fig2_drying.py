@@ -12,7 +12,7 @@ Plots the dry fraction and ``X_max`` against ``(p-1)/dgamma`` with two snapshots
 
 Usage::
 
-    python scripts/reproduce/fig2_drying.py --scale small    # 40x40 (paper: 80x80)
+    python scripts/reproduce/fig2_drying.py --scale small    # 32x32 (paper: 80x80)
 """
 
 from __future__ import annotations
@@ -34,7 +34,8 @@ SNAP_AT = (1.19, 2.79)  # (p-1)/dgamma of the paper's snapshots
 P_END = 3.2  # run until (p-1)/dgamma exceeds this
 CONFIG = {
     "smoke": dict(n=6, max_events=20, snapshot_every=1),
-    "small": dict(n=40, max_events=1500, snapshot_every=2),
+    # 40x40 (1500 events) did not finish in 67 min on the shared 2-core CPU, see the docs
+    "small": dict(n=32, max_events=400, snapshot_every=2),
     "paper": dict(n=80, max_events=6000, snapshot_every=5),
 }
 

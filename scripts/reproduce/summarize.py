@@ -85,20 +85,34 @@ def main(argv=None):
     d6 = _load(out, "fig6_alpha_vs_invG")
     if d6:
         print(f"### Figs. 5-7 sweep ({d6['lattice'][0]}x{d6['lattice'][1]}, {d6['seeds']} seeds)\n")
-        print("| dgamma | K | G | G/K | Gamma | alpha' | seed std | events | stops | non-conv. |")
-        print("|" + "---|" * 10)
+        print(
+            "| dgamma | K | G | G/K | Gamma | alpha' | seed std | alpha' (as printed) | events "
+            "| stops | non-conv. |"
+        )
+        print("|" + "---|" * 11)
         for p in d6["points"]:
             print(
                 f"| {p['dgamma']:g} | {p['K']:.0e} | {p['G']:g} | {p['G_over_K']:g} | "
                 f"{p['Gamma']:.3g} | {f(p['alpha_prime'], '.2f')} | "
                 f"{f(p['alpha_seed_std'], '.2f')} | "
+                f"{f(p.get('alpha_prime_unweighted_moments'), '.2f')} | "
                 f"{p['events_mean']:.0f} | {','.join(p['stop_reasons'])} | "
                 f"{100 * p['nonconverged_fraction']:.0f}% |"
             )
-        tr = d6["transition"]
-        print(f"\n- transition (alpha' = {tr['level']}): pooled {tr['pooled']}")
-        for s in tr["per_series"]:
-            print(f"  - K={s['K']:.0e}, dg={s['dgamma']:g}: Gamma_cross {f(s['Gamma_cross'])}")
+        print()
+        for key in ("transition", "transition_midlevel", "transition_unweighted_moments"):
+            tr = d6.get(key)
+            if not tr:
+                continue
+            pooled = tr["pooled"] or {}
+            print(
+                f"- {key} (alpha' = {tr['level']:.3f}): pooled Gamma* = "
+                f"{f(pooled.get('Gamma_star'))} ({pooled.get('misclassified')} of "
+                f"{pooled.get('points')} points on the wrong side); per (K, dgamma): "
+                + ", ".join(
+                    f"{s['K']:.0e}/{s['dgamma']:g}: {f(s['Gamma_cross'])}" for s in tr["per_series"]
+                )
+            )
         oc = d6["onset_check"]
         print(
             f"- onset: {oc['runs']} runs, max |p_first - p_analytic| = "
