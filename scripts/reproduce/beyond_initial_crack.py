@@ -52,7 +52,9 @@ P_BRACKET = (0.25, 2.5)
 SCALES = {
     # sizes nx (ny = 2 nx), nu values, bisection steps after the bracket
     "smoke": dict(nx=(5, 6), nus=(2.0,), steps=2),
-    "small": dict(nx=(9, 13, 17), nus=(2.0, 1.5), steps=7),
+    # nu = 3/2 is left out of the small set: at K = G = 1 its relaxations mostly fail to
+    # converge (68 of 72 events on 9x18 at p = 0.25, 19 minutes for that one run).
+    "small": dict(nx=(9, 13, 17), nus=(2.0,), steps=7),
     "paper": dict(nx=(9, 13, 17, 25, 33, 49, 65), nus=(2.0, 1.5), steps=10),
 }
 
@@ -226,6 +228,8 @@ def main(argv=None):
         crack_fraction=CRACK_FRACTION,
         divides_at=DIVIDES_AT,
         summary=summary,
+        # wall_s is this invocation (cached runs cost nothing); compute_s sums the runs.
+        compute_s=sum(x["wall_s"] for rows in by_nu.values() for r in rows for x in r["runs"]),
         rows={str(nu): rows for nu, rows in by_nu.items()},
     )
     common.write_json(args, NAME, data, t0)
