@@ -1,3 +1,5 @@
+import importlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -168,3 +170,140 @@ def test_dgrad_dK_by_autodiff():
 
     h = 1.0
     assert np.isclose(jax.grad(f)(1e4), (f(1e4 + h) - f(1e4 - h)) / (2 * h), rtol=1e-8)
+
+
+# --- the custom-JVP energy against plain autodiff of the cell gather (issue 4) -----------------
+
+_energy_mod = importlib.import_module("jaxcrack.energy")
+
+
+def _case(nx, ny, seed, nu=2.0, frac=0.2):
+    lat = jc.TriangularLattice(nx, ny)
+    prm = jc.Params(1e4, 1e3, 1e-3, nu=nu)
+    p = 1.004
+    u = analytic.uniaxial_displacement(lat, p, 1e4, 1e3, nu) + _field(lat, seed, 1e-4)
+    phi = (jax.random.uniform(jax.random.key(seed + 100), (lat.num_cells,)) < frac).astype(float)
+    return lat, prm, p, u, phi
+
+
+def _rel(a, b):
+    return float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b)))
+
+
+@pytest.mark.parametrize("nx,ny", [(3, 3), (4, 5), (7, 6)])
+def test_vertex_corners_is_the_incidence_of_cells(nx, ny):
+    lat = jc.TriangularLattice(nx, ny)
+    vc, M = lat.vertex_corners, lat.num_cells
+    assert vc.shape == (lat.num_vertices, 6) and vc.dtype == np.int32
+    flat = lat.cells.T.reshape(-1)  # corner-major: a*M + m
+    for n in range(lat.num_vertices):
+        row = vc[n]
+        real = row[row < 3 * M]
+        assert np.all(row[len(real) :] == 3 * M)
+        assert np.array_equal(real, np.flatnonzero(flat == n))
+        i = n // ny
+        assert len(real) == (3 if i in (0, nx - 1) else 6)
+
+
+@pytest.mark.parametrize("nx,ny", [(3, 3), (4, 5), (7, 6)])
+def test_corner_invariants_match_shape_gradients(nx, ny):
+    lat = jc.TriangularLattice(nx, ny)
+    u = _field(lat, 11)
+    tr0, dev0 = strain_invariants(lat, u)
+    tr1, dev1 = _energy_mod._corner_invariants(*_energy_mod._corners(lat, u))
+    assert np.allclose(tr1, tr0, rtol=0, atol=1e-15 * float(jnp.max(jnp.abs(tr0))))
+    assert np.allclose(dev1, dev0, rtol=0, atol=1e-14 * float(jnp.max(dev0)))
+
+
+@pytest.mark.parametrize("nu", [2.0, 1.5])
+@pytest.mark.parametrize("nx,ny", [(4, 4), (7, 6)])
+def test_value_and_grad_equal_plain_autodiff(nx, ny, nu):
+    lat, prm, p, u, phi = _case(nx, ny, 1, nu)
+    new = jax.jit(jax.value_and_grad(lambda u: jc.mechanical_energy(lat, u, phi, p, prm)))
+    ref = jax.value_and_grad(lambda u: _energy_mod._mechanical_energy_autodiff(lat, u, phi, p, prm))
+    (v1, g1), (v0, g0) = new(u), ref(u)
+    assert abs(float(v1 - v0)) <= 1e-13 * abs(float(v0))
+    assert _rel(g1, g0) <= 1e-13
+    assert np.all(g1[lat.fixed_vertices] == 0)
+    # central differences on a few free components
+    f = jax.jit(lambda u: jc.mechanical_energy(lat, u, phi, p, prm))
+    h = 1e-7
+    for n in np.flatnonzero(~lat.fixed_vertices)[:: max(1, lat.num_free_vertices // 6)]:
+        for a in range(2):
+            e = jnp.zeros_like(u).at[n, a].set(h)
+            fd = (f(u + e) - f(u - e)) / (2 * h)
+            assert np.isclose(g1[n, a], fd, rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize("nu", [2.0, 1.5])
+def test_hvp_and_hessian_equal_plain_autodiff(nu):
+    lat, prm, p, u, phi = _case(4, 4, 2, nu)
+    fnew = lambda u: jc.mechanical_energy(lat, u, phi, p, prm)  # noqa: E731
+    fold = lambda u: _energy_mod._mechanical_energy_autodiff(lat, u, phi, p, prm)  # noqa: E731
+    v = _field(lat, 3, 1.0)
+    h1 = jax.jit(lambda u, v: jax.jvp(jax.grad(fnew), (u,), (v,))[1])(u, v)
+    h0 = jax.jvp(jax.grad(fold), (u,), (v,))[1]
+    assert _rel(h1, h0) <= 1e-12
+    # reverse over reverse, and the full Hessian (forward over reverse) of a 4x4 lattice
+    r1 = jax.grad(lambda u: jnp.vdot(jax.grad(fnew)(u), v))(u)
+    assert _rel(r1, h0) <= 1e-12
+    H1, H0 = jax.hessian(fnew)(u), jax.hessian(fold)(u)
+    assert _rel(H1, H0) <= 1e-12
+    H = np.asarray(H1).reshape(2 * lat.num_vertices, -1)
+    assert np.allclose(H, H.T, rtol=0, atol=1e-12 * np.abs(H).max())
+
+
+def test_derivatives_in_phi_p_K_G_equal_plain_autodiff():
+    """The custom JVP carries tangents of every argument, mixed second derivatives included."""
+    lat, _, p, u, phi = _case(5, 4, 4)
+
+    def make(fn):
+        def f(u, phi, p, K, G):
+            return fn(lat, u, phi, p, jc.Params(K, G, 1e-3))
+
+        return f
+
+    fnew, fold = make(jc.mechanical_energy), make(_energy_mod._mechanical_energy_autodiff)
+    args = (u, phi, p, 1e4, 1e3)
+    g1 = jax.grad(fnew, argnums=(0, 1, 2, 3, 4))(*args)
+    g0 = jax.grad(fold, argnums=(0, 1, 2, 3, 4))(*args)
+    for a, b in zip(g1, g0, strict=True):
+        assert _rel(a, b) <= 1e-13
+    # d(grad_u)/d(p, K, G) by forward mode, as sensitivity.py uses it
+    for k in (2, 3, 4):
+        t1 = jax.jacfwd(jax.grad(fnew), argnums=k)(*args)
+        t0 = jax.jacfwd(jax.grad(fold), argnums=k)(*args)
+        assert _rel(t1, t0) <= 1e-12
+    # and through jax.vjp of the gradient in K (reverse over reverse)
+    w = _field(lat, 5, 1.0)
+    k1 = jax.grad(lambda K: jnp.vdot(jax.grad(fnew)(u, phi, p, K, 1e3), w))(1e4)
+    k0 = jax.grad(lambda K: jnp.vdot(jax.grad(fold)(u, phi, p, K, 1e3), w))(1e4)
+    assert np.isclose(k1, k0, rtol=1e-12)
+
+
+def test_custom_energy_vmaps_and_jits():
+    lat, prm, p, _, phi = _case(4, 4, 6)
+    us = jnp.stack([_field(lat, s, 1e-4) for s in range(3)])
+    Ks = jnp.array([1e4, 2e4, 5e3])
+
+    def f(u, K):
+        return jc.mechanical_energy(lat, u, phi, p, jc.Params(K, 1e3, 1e-3))
+
+    g = jax.jit(jax.vmap(jax.grad(f)))(us, Ks)
+    loop = jnp.stack([jax.grad(f)(u, K) for u, K in zip(us, Ks, strict=True)])
+    assert _rel(g, loop) <= 1e-14
+    v = jax.vmap(f)(us, Ks)
+    ref = jnp.stack(
+        [
+            _energy_mod._mechanical_energy_autodiff(lat, u, phi, p, jc.Params(K, 1e3, 1e-3))
+            for u, K in zip(us, Ks, strict=True)
+        ]
+    )
+    assert np.allclose(v, ref, rtol=1e-13)
+    # bool phi is accepted as before
+    b = phi.astype(bool)
+    assert np.isclose(
+        jc.mechanical_energy(lat, us[0], b, p, prm),
+        jc.mechanical_energy(lat, us[0], phi, p, prm),
+        rtol=1e-15,
+    )

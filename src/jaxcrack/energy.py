@@ -9,7 +9,13 @@ Everything here is a pure function of arrays; ``jax.jit``, ``jax.grad``, ``jax.v
 
 from __future__ import annotations
 
+import math
+from functools import partial
+
+import jax
 import jax.numpy as jnp
+import numpy as np
+from jax.custom_derivatives import SymbolicZero
 
 from .lattice import TriangularLattice
 from .params import Params
@@ -107,6 +113,207 @@ def mechanical_energy(lattice: TriangularLattice, u, phi, p, params: Params):
 
     It differs from :func:`energy` by ``sum_m dV [gamma_m phi_m + p (1 - phi_m)]``, which does not
     depend on ``u``; relaxation minimises this form.
+
+    Differentiable in ``u``, ``phi``, ``p``, ``K`` and ``G`` to any order (``jax.grad``,
+    ``jax.jvp``, ``jax.hessian``, ``jax.vmap``). Custom JVPs (for speed on CPU, see the energy
+    section of docs/benchmarks.md and scripts/bench_energy.py) give
+
+    - the value from six scalar int32 gathers of the x and y corner displacements and the two
+      shape-gradient patterns (down/up cells) as constants;
+    - the gradient in ``u`` from written-out corner forces, assembled by a *gather* over
+      :attr:`TriangularLattice.vertex_corners` instead of the scatter-add of plain autodiff;
+    - second derivatives (``jax.jvp`` of the gradient, ``jax.hessian``) by plain autodiff of
+      the gather form, as before.
+
+    Values equal those of plain autodiff (``_mechanical_energy_autodiff``) up to rounding
+    (tests/test_energy.py: 1e-13 relative for value and gradient, 1e-12 for second
+    derivatives).
+    """
+    u = jnp.where(jnp.asarray(lattice.fixed_vertices)[:, None], 0.0, u)
+    dt = u.dtype
+    phi = jnp.asarray(phi)
+    phi = (
+        phi.astype(jnp.promote_types(phi.dtype, dt))
+        if jnp.issubdtype(phi.dtype, jnp.floating)
+        else phi.astype(dt)
+    )
+    p, K, G = (jnp.asarray(a, dt) for a in (p, params.K, params.G))
+    return _mech(lattice, params.nu, params.b, u, phi, p, K, G)
+
+
+_ROW = math.sqrt(3.0) / 2.0
+
+
+def _corners(lattice: TriangularLattice, u):
+    """The corner displacements ``(ax, bx, cx, ay, by, cy)``, each ``(M,)``.
+
+    Six 1-D scalar gathers with int32 tables: XLA:CPU gathers scalars several times faster than
+    the 2-vectors of ``u[cells]``, and 1-D operands keep the per-cell arithmetic free of
+    reshapes and pads (scripts/bench_energy.py).
+    """
+    idx = [jnp.asarray(np.ascontiguousarray(lattice.cells[:, a]), jnp.int32) for a in range(3)]
+    ux, uy = u[:, 0], u[:, 1]
+    return tuple(ux[i] for i in idx) + tuple(uy[i] for i in idx)
+
+
+def _corner_invariants(ax, bx, cx, ay, by, cy):
+    """``(tr U, |dev U|^2)``, each ``(M,)``, from the corner displacements (each ``(M,)``).
+
+    Every cell's corners ``(a, b, c)`` sit at ``(0, 0), (0, 1), (+-sqrt(3)/2, 1/2)`` relative to
+    ``a`` (``+`` for down cells, even ``m``; ``-`` for up cells), so the displacement gradient is
+    ``du/dy = u_b - u_a`` and ``du/dx = +-(u_c - (u_a + u_b)/2) / (sqrt(3)/2)`` with no
+    per-cell shape-gradient table (test_energy checks it against ``shape_gradients``).
+    """
+    m = jax.lax.iota(jnp.int32, ax.shape[-1])
+    sgn = jnp.where(m % 2 == 0, 1.0 / _ROW, -1.0 / _ROW).astype(ax.dtype)
+    dxx = sgn * (cx - 0.5 * (ax + bx))
+    dyx = sgn * (cy - 0.5 * (ay + by))
+    dxy = bx - ax
+    dyy = by - ay
+    tr = dxx + dyy
+    exy = 0.5 * (dxy + dyx)
+    dev2 = 0.5 * (dxx - dyy) ** 2 + 2.0 * exy**2
+    return tr, dev2
+
+
+def _cell_sum(dV, nu, b, corners, phi, p, K, G):
+    tr, dev2 = _corner_invariants(*corners)
+    fe = elastic_density(tr, dev2, K, G, nu, b)
+    return dV * jnp.sum(fe + p * tr * (1.0 - phi))
+
+
+def _assemble(lattice: TriangularLattice, forces):
+    """Vertex forces ``(N, 2)`` from the corner forces ``(fax, fbx, fcx, fay, fby, fcy)``.
+
+    The transpose of :func:`_corners` as a gather over ``vertex_corners`` (padding points at an
+    appended zero) and six explicit adds, so no scatter-add.
+    """
+    idx = jnp.asarray(lattice.vertex_corners)
+    zero = jnp.zeros((1,), forces[0].dtype)
+
+    def one(fa, fb, fc):
+        g = jnp.concatenate([fa, fb, fc, zero])[idx]
+        return ((g[:, 0] + g[:, 1]) + (g[:, 2] + g[:, 3])) + (g[:, 4] + g[:, 5])
+
+    return jnp.stack([one(*forces[:3]), one(*forces[3:])], axis=-1)
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
+def _mech(lattice, nu, b, u, phi, p, K, G):
+    return _cell_sum(lattice.dV, nu, b, _corners(lattice, u), phi, p, K, G)
+
+
+def _g_and_slope(x, nu: float, b: float):
+    """:func:`smoothed_g` and its derivative ``g'(x)``, written out (same branches)."""
+    s = b * x
+    t = jnp.clip((s + 1.0) / 2.0, 0.0, 1.0)
+    w = 1.0 - t
+    if nu <= 2.0:
+        c = 2.0 * (2.0 - nu)
+        q = w**2 * (1.0 + c * t)
+        dq = w * (c * w - 2.0 * (1.0 + c * t))
+    else:
+        k = 2.0 * (nu - 1.0)
+        q = w**k
+        dq = -k * w ** (k - 1.0)
+    scale = b ** (1.0 - nu)
+    band, dband = scale * q, scale * (0.5 * b) * dq
+    neg = jnp.where(s < -1.0, -x, 1.0)
+    if nu == 2.0:
+        power, dpower = neg, -1.0
+    else:
+        power, dpower = neg ** (nu - 1.0), -(nu - 1.0) * neg ** (nu - 2.0)
+    g = jnp.where(s < -1.0, power, jnp.where(s > 1.0, 0.0, band))
+    dg = jnp.where(s < -1.0, dpower, jnp.where(s > 1.0, 0.0, dband))
+    return g, dg
+
+
+def _corner_forces(dV, nu, b, corners, phi, p, K, G):
+    """``d/d corners`` of :func:`_cell_sum`: six ``(M,)`` arrays, written out.
+
+    With ``e = dV [g(tr) W + p tr (1 - phi)]``, ``W = K/2 tr^2 + G |dev U|^2``, the stress is
+    ``de/dD = e_tr I + e_dev (D - tr/2 I)`` symmetrised, ``e_tr = dV (g' W + g K tr + p(1-phi))``,
+    ``e_dev = dV g G``; the corner forces follow from the two shape-gradient patterns. Short
+    per-cell expressions matter: XLA:CPU evaluates them once per corner.
+    """
+    ax, bx, cx, ay, by, cy = corners
+    m = jax.lax.iota(jnp.int32, ax.shape[-1])
+    sgn = jnp.where(m % 2 == 0, 1.0 / _ROW, -1.0 / _ROW).astype(ax.dtype)
+    dxx = sgn * (cx - 0.5 * (ax + bx))
+    dyx = sgn * (cy - 0.5 * (ay + by))
+    dxy = bx - ax
+    dyy = by - ay
+    tr = dxx + dyy
+    d = dxx - dyy
+    exy2 = dxy + dyx  # 2 exy
+    g, dg = _g_and_slope(tr, nu, b)
+    W = 0.5 * K * tr**2 + G * (0.5 * d**2 + 0.5 * exy2**2)
+    e_tr = dV * (dg * W + g * K * tr + p * (1.0 - phi))
+    e_dev = dV * G * g
+    s1 = sgn * (e_tr + e_dev * d)  # sgn * d e / d dxx
+    s3 = sgn * (e_dev * exy2)  # sgn * d e / d dyx
+    sxy = e_dev * exy2  # d e / d dxy
+    syy = e_tr - e_dev * d  # d e / d dyy
+    return (-0.5 * s1 - sxy, -0.5 * s1 + sxy, s1, -0.5 * s3 - syy, -0.5 * s3 + syy, s3)
+
+
+@partial(_mech.defjvp, symbolic_zeros=True)
+def _mech_jvp(lattice, nu, b, primals, tangents):
+    u, *rest = primals
+    du, *drest = tangents
+    corners = _corners(lattice, u)
+    cell = partial(_cell_sum, lattice.dV, nu, b, corners)
+    val = cell(*rest)
+    out = jnp.zeros_like(val)
+    if type(du) is not SymbolicZero:
+        out = out + jnp.vdot(_grad_u(lattice, nu, b, u, *rest), du)
+    if any(type(t) is not SymbolicZero for t in drest):
+        # phi, p, K, G enter elementwise: plain autodiff at fixed corners.
+        drest = [
+            jnp.zeros_like(x) if type(t) is SymbolicZero else t
+            for x, t in zip(rest, drest, strict=True)
+        ]
+        out = out + jax.jvp(cell, tuple(rest), tuple(drest))[1]
+    return val, out
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
+def _grad_u(lattice, nu, b, u, phi, p, K, G):
+    """``d _mech / d u`` ``(N, 2)``: written-out corner forces assembled by gathers over
+    ``vertex_corners``, so reverse mode never transposes the cell gather into a scatter-add."""
+    corners = _corners(lattice, u)
+    return _assemble(lattice, _corner_forces(lattice.dV, nu, b, corners, phi, p, K, G))
+
+
+def _autodiff_sum(lattice, nu, b, u, phi, p, K, G):
+    tr, dev2 = strain_invariants(lattice, u)
+    return lattice.dV * jnp.sum(elastic_density(tr, dev2, K, G, nu, b) + p * tr * (1.0 - phi))
+
+
+@partial(_grad_u.defjvp, symbolic_zeros=True)
+def _grad_u_jvp(lattice, nu, b, primals, tangents):
+    # Second derivatives (Hessian-vector products, d grad / d(p, K, G)) by forward-over-reverse
+    # autodiff of the plain gather form: measured faster on CPU than differentiating the
+    # written-out forces above, whose long per-corner expressions XLA repeats per corner.
+    out = _grad_u(lattice, nu, b, *primals)
+    live = [i for i, t in enumerate(tangents) if type(t) is not SymbolicZero]
+    if not live:
+        return out, jnp.zeros_like(out)
+
+    def ref(*xs):
+        args = list(primals)
+        for i, x in zip(live, xs, strict=True):
+            args[i] = x
+        return jax.grad(_autodiff_sum, argnums=3)(lattice, nu, b, *args)
+
+    _, t = jax.jvp(ref, tuple(primals[i] for i in live), tuple(tangents[i] for i in live))
+    return out, t
+
+
+def _mechanical_energy_autodiff(lattice: TriangularLattice, u, phi, p, params: Params):
+    """Reference: :func:`mechanical_energy` by plain autodiff of the ``(M, 3)`` gather.
+
+    The implementation before the custom JVP; tests and scripts/bench_energy.py compare with it.
     """
     u = jnp.where(jnp.asarray(lattice.fixed_vertices)[:, None], 0.0, u)
     tr, dev2 = strain_invariants(lattice, u)

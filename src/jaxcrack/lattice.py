@@ -55,6 +55,9 @@ class TriangularLattice:
         ``B[m, a, beta] = d N_a / d x_beta`` on cell ``m``; the displacement gradient of cell m is
         ``sum_a u[cells[m, a], alpha] * B[m, a, beta]``.
       dV: cell area ``sqrt(3)/4``; H: thickness ``sqrt(3)(nx-1)/2``.
+      vertex_corners: ``(N, 6)`` int32 (computed on first use), the corner-major flat indices
+        ``a*M + m`` with ``cells[m, a] == n`` of every cell incident to vertex ``n``, padded with
+        ``3*M`` (one past the last corner) where a vertex has fewer than 6 cells.
     """
 
     def __init__(self, nx: int, ny: int):
@@ -141,3 +144,25 @@ class TriangularLattice:
         levels ``0, 1, 2, ...`` in order.
         """
         return 2 * self.strip + self.is_up.astype(np.int64)
+
+    @cached_property
+    def vertex_corners(self) -> np.ndarray:
+        """``(N, 6)`` int32: vertex -> corner-major flat index ``a*M + m`` of its incident cells.
+
+        Row ``n`` lists, in increasing order, the ``a*M + m`` with ``cells[m, a] == n``, padded
+        with ``3*M``. Interior vertices have 6 cells, the top and bottom rows 3. The gradient of a
+        sum of per-cell terms is then a *gather* of the per-corner forces
+        ``concat(f_0, f_1, f_2, [0])`` (``f_a`` of shape ``(M,)``, one per corner) with this
+        table and a sum over its 6 columns: the transpose of the cell gather ``u[cells]``
+        without a scatter-add.
+        """
+        flat = self.cells.T.reshape(-1)
+        order = np.argsort(flat, kind="stable")
+        counts = np.bincount(flat, minlength=self.num_vertices)
+        if counts.max() > 6:  # pragma: no cover - a triangular lattice has degree 6
+            raise AssertionError("a vertex is in more than 6 cells")
+        out = np.full((self.num_vertices, 6), 3 * self.num_cells, dtype=np.int32)
+        start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        slot = np.arange(flat.size) - np.repeat(start, counts)
+        out[flat[order], slot] = order
+        return out
