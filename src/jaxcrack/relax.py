@@ -7,11 +7,14 @@ Solvers behind one interface (:func:`relax`), all running under ``jax.jit`` and 
   (:mod:`jaxcrack.precond`: FFT in y, block-tridiagonal solve in x, ``O(N log N)``).
 - ``"plbfgs-strip"``: the same with the operator homogenised over each strip from the per-cell
   Hessians of the warm start, so it follows a growing dry region (costlier to build).
-- ``"lbfgs"``: unpreconditioned L-BFGS. All three use a line search on directional derivatives
-  only (strong-Wolfe curvature test ``|phi'(a)| <= c2 |phi'(0)|``, bracketing by the sign of
-  ``phi'`` with safeguarded secant steps). DESIGN.md section 3 shows that function-value line
-  searches stall near ``max|grad| ~ 1e-7`` because ``J~`` changes below its rounding there;
-  derivatives keep their precision, so these solvers converge to ``1e-12``.
+- ``"lbfgs"``: unpreconditioned L-BFGS. All three use a strong-Wolfe line search driven by
+  directional derivatives (curvature test ``|phi'(a)| <= c2 |phi'(0)|``, bracketing by the sign
+  of ``phi'`` with safeguarded secant steps) plus an Armijo decrease test with a slack of
+  ``1e-11 (1 + |J~|)``, far above the rounding of ``J~``. DESIGN.md section 3 shows that plain
+  function-value line searches stall near ``max|grad| ~ 1e-7`` because ``J~`` changes below its
+  rounding there; the slack makes the decrease test pass there, derivatives keep their
+  precision, so these solvers converge to ``1e-12``. Without the decrease test, steps climbed
+  over barriers in the shear-band regime (S3, docs/benchmarks.md).
 - ``"jaxopt-lbfgs"`` and ``"jaxopt-ncg"``: jaxopt's LBFGS and NonlinearCG (jaxopt is archived;
   it is imported lazily). Their stopping test is on the l2 norm of the gradient, which is stricter
   than ours.
@@ -94,12 +97,23 @@ class _LSState(NamedTuple):
     a_lo: jax.Array
     d_lo: jax.Array
     g_lo: jax.Array
+    f_lo: jax.Array
     a_hi: jax.Array
     d_hi: jax.Array
     g_acc: jax.Array
+    f_acc: jax.Array
     a_acc: jax.Array
     done: jax.Array
     n: jax.Array
+
+
+# Sufficient-decrease constants of the line search: Armijo's c1, and the slack ``ftol`` (relative
+# to ``1 + |J|``) that keeps the test blind to rounding. ``J~`` is a sum of ``M`` terms whose
+# rounding error is about 1e-14 at 40x40 (scripts/s3_diagnosis.py measures it); 1e-11 is a
+# thousand times that, so near a minimum, where a step changes ``J~`` by less than its rounding,
+# the test always passes and the derivative-only convergence of DESIGN.md section 3 is kept.
+_ARMIJO_C1 = 1e-4
+_ARMIJO_FTOL = 1e-11
 
 
 def _line_search(grad_fn, x, d, dphi0, a0, c2=0.9, max_evals=30):
@@ -107,18 +121,42 @@ def _line_search(grad_fn, x, d, dphi0, a0, c2=0.9, max_evals=30):
 
     Returns ``(a, g(x + a d), evaluations, success)``. On failure it returns the largest step
     known to lie on the descending side (``a_lo``; 0 if none), so a failed search never
-    climbs.
+    climbs. Without function values nothing stops the accepted point from lying past a barrier
+    (higher than ``x``); :func:`_line_search_armijo` adds that test.
+    """
+    a, _, g, n, ok = _line_search_armijo(None, grad_fn, x, d, dphi0, a0, None, c2, max_evals)
+    return a, g, n, ok
+
+
+def _line_search_armijo(vg_fn, grad_fn, x, d, dphi0, a0, f0, c2=0.9, max_evals=30):
+    """The strong-Wolfe search of :func:`_line_search`, with (given ``vg_fn: x -> (J, g)`` and
+    ``f0 = J(x)``) the sufficient-decrease test
+
+        ``phi(a) <= phi(0) + c1 a phi'(0) + ftol (1 + |phi(0)|)``.
+
+    A point that fails it is an overshoot, whatever the sign of ``phi'`` there: the bracket
+    shrinks towards the last point that passed both tests, by quadratic interpolation of
+    ``phi``. In the shear-band regime (S3,
+    docs/benchmarks.md) the curvature test alone accepted steps that raised ``J~`` by up to
+    0.4 across a barrier between basins, and L-BFGS then wandered for 20000 iterations with
+    ``max|grad|`` growing to 30-40. ``vg_fn = None`` gives the derivative-only search.
+
+    Returns ``(a, J(x + a d) (f0 or 0 without vg_fn), g(x + a d), evaluations, success)``.
     """
     inf = jnp.array(jnp.inf, dtype=x.dtype)
     zero = jnp.zeros((), x.dtype)
+    f0 = zero if f0 is None else f0
+    slack = _ARMIJO_FTOL * (1.0 + jnp.abs(f0))
     init = _LSState(
         a=a0,
         a_lo=zero,
         d_lo=dphi0,
         g_lo=jnp.zeros_like(x),
+        f_lo=f0,
         a_hi=inf,
         d_hi=zero,
         g_acc=jnp.zeros_like(x),
+        f_acc=f0,
         a_acc=zero,
         done=jnp.array(False),
         n=jnp.array(0),
@@ -128,22 +166,41 @@ def _line_search(grad_fn, x, d, dphi0, a0, c2=0.9, max_evals=30):
         return (~s.done) & (s.n < max_evals)
 
     def body(s):
-        g = grad_fn(x + s.a * d)
+        if vg_fn is None:
+            g = grad_fn(x + s.a * d)
+            f = zero
+            armijo = jnp.array(True)
+        else:
+            f, g = vg_fn(x + s.a * d)
+            armijo = f <= f0 + _ARMIJO_C1 * s.a * dphi0 + slack
         dphi = jnp.vdot(g, d)
-        ok = jnp.abs(dphi) <= c2 * jnp.abs(dphi0)
-        descending = dphi < 0
+        ok = armijo & (jnp.abs(dphi) <= c2 * jnp.abs(dphi0))
+        descending = armijo & (dphi < 0)
         a_lo = jnp.where(~ok & descending, s.a, s.a_lo)
         d_lo = jnp.where(~ok & descending, dphi, s.d_lo)
         g_lo = jnp.where(~ok & descending, g, s.g_lo)
+        f_lo = jnp.where(~ok & descending, f, s.f_lo)
         a_hi = jnp.where(~ok & ~descending, s.a, s.a_hi)
-        d_hi = jnp.where(~ok & ~descending, dphi, s.d_hi)
+        # Past a barrier phi' can be negative again; the secant then needs a positive slope at
+        # a_hi, and |phi'(0)| stands in for it (as for a non-finite gradient below).
+        d_hi = jnp.where(~ok & ~descending, jnp.where(armijo, dphi, jnp.abs(dphi0)), s.d_hi)
         bracketed = jnp.isfinite(a_hi)
         width = a_hi - a_lo
         secant = a_lo - d_lo * width / jnp.where(d_hi != d_lo, d_hi - d_lo, 1.0)
         secant = jnp.clip(secant, a_lo + 0.1 * width, a_hi - 0.1 * width)
-        nxt = jnp.where(bracketed, secant, 4.0 * s.a)
+        # After an Armijo failure, the minimiser of the quadratic through (a_lo, phi, phi') and
+        # (a, phi), kept in [1%, 50%] of the way from a_lo: a rise of J~ by far more than the
+        # predicted decrease cuts the step by up to 100x at once, where the secant on the
+        # stand-in slope only halves it. On the first S3 event at 24x24 this cut plbfgs from
+        # 31414 to 11005 evaluations (13134 without the Armijo test).
+        h = s.a - s.a_lo
+        curv = f - s.f_lo - s.d_lo * h
+        quad = s.a_lo - s.d_lo * h**2 / (2.0 * jnp.where(curv > 0, curv, 1.0))
+        quad = jnp.where(curv > 0, quad, s.a_lo + 0.5 * h)
+        quad = jnp.clip(quad, s.a_lo + 0.01 * h, s.a_lo + 0.5 * h)
+        nxt = jnp.where(bracketed, jnp.where(armijo, secant, quad), 4.0 * s.a)
         # A non-finite gradient is treated as an overshoot: shrink towards a_lo.
-        finite = jnp.isfinite(dphi)
+        finite = jnp.isfinite(dphi) & jnp.isfinite(f)
         a_hi = jnp.where(finite, a_hi, s.a)
         d_hi = jnp.where(finite, d_hi, jnp.abs(dphi0))
         nxt = jnp.where(finite, nxt, 0.5 * (a_lo + s.a))
@@ -153,9 +210,11 @@ def _line_search(grad_fn, x, d, dphi0, a0, c2=0.9, max_evals=30):
             a_lo=a_lo,
             d_lo=d_lo,
             g_lo=g_lo,
+            f_lo=f_lo,
             a_hi=a_hi,
             d_hi=d_hi,
             g_acc=jnp.where(ok, g, s.g_acc),
+            f_acc=jnp.where(ok, f, s.f_acc),
             a_acc=jnp.where(ok, s.a, s.a_acc),
             done=ok,
             n=s.n + 1,
@@ -163,12 +222,14 @@ def _line_search(grad_fn, x, d, dphi0, a0, c2=0.9, max_evals=30):
 
     s = lax.while_loop(cond, body, init)
     a = jnp.where(s.done, s.a_acc, s.a_lo)
+    f = jnp.where(s.done, s.f_acc, s.f_lo)
     g = jnp.where(s.done, s.g_acc, s.g_lo)
-    return a, g, s.n, s.done
+    return a, f, g, s.n, s.done
 
 
 class _LBFGSState(NamedTuple):
     x: jax.Array
+    f: jax.Array
     g: jax.Array
     S: jax.Array
     Y: jax.Array
@@ -206,9 +267,16 @@ def _two_loop(g, S, Y, rho, count, m, hinv=None):
 
 
 def lbfgs_minimize(
-    grad_fn, x0, gtol, maxiter, memory: int = _MEMORY, first_step: float = 1e-3, hinv=None
+    grad_fn,
+    x0,
+    gtol,
+    maxiter,
+    memory: int = _MEMORY,
+    first_step: float = 1e-3,
+    hinv=None,
+    value_and_grad_fn=None,
 ):
-    """Minimise a function given only its gradient ``grad_fn`` (pure, jit/vmap-safe).
+    """Minimise a function given its gradient ``grad_fn`` (pure, jit/vmap-safe).
 
     Args:
       grad_fn: ``x -> dJ/dx``, same shape as ``x0`` (1-D).
@@ -222,13 +290,22 @@ def lbfgs_minimize(
         approximation of the inverse Hessian. It replaces the scaled identity of the two-loop
         recursion and gives the first step ``-H0^{-1} g`` (a Newton step for the reference
         operator).
+      value_and_grad_fn: optional ``x -> (J, dJ/dx)``. With it every step must also decrease
+        ``J`` (Armijo, with a slack far above rounding: :func:`_line_search_armijo`), so the
+        iteration is a descent method; it then replaces ``grad_fn``. Without it only the
+        curvature test holds, and a step may climb over a barrier where ``J`` is not convex.
     Returns:
       ``(x, RelaxInfo)``.
     """
     n = x0.shape[0]
-    g0 = grad_fn(x0)
+    vg_fn = value_and_grad_fn
+    if vg_fn is None:
+        f0, g0 = jnp.zeros((), x0.dtype), grad_fn(x0)
+    else:
+        f0, g0 = vg_fn(x0)
     init = _LBFGSState(
         x=x0,
+        f=f0,
         g=g0,
         S=jnp.zeros((memory, n), x0.dtype),
         Y=jnp.zeros((memory, n), x0.dtype),
@@ -262,7 +339,9 @@ def lbfgs_minimize(
         else:
             d = lax.cond(~(dphi0 < 0) | ~jnp.isfinite(dphi0), steepest, lambda g: d, s.g)
         dphi0 = jnp.vdot(s.g, d)
-        a, g_new, nev, ok = _line_search(grad_fn, s.x, d, dphi0, jnp.ones((), s.x.dtype))
+        a, f_new, g_new, nev, ok = _line_search_armijo(
+            vg_fn, grad_fn, s.x, d, dphi0, jnp.ones((), s.x.dtype), s.f
+        )
         step = a * d
         y = g_new - s.g
         sy = jnp.vdot(step, y)
@@ -281,6 +360,7 @@ def lbfgs_minimize(
         rho = jnp.where(reset, jnp.zeros_like(rho), rho)
         return _LBFGSState(
             x=jnp.where(moved, s.x + step, s.x),
+            f=jnp.where(moved, f_new, s.f),
             g=jnp.where(moved, g_new, s.g),
             S=S,
             Y=Y,
@@ -370,7 +450,7 @@ def _preconditioner(lattice, p, params, x=None):
     return lambda q: precond.apply_inverse(lattice, factor, q)
 
 
-def _restarted_plbfgs(lattice, grad_fn, x0, p, params, gtol, maxiter, chunk=300):
+def _restarted_plbfgs(lattice, grad_fn, x0, p, params, gtol, maxiter, chunk=300, vg_fn=None):
     """Strip-homogenised preconditioned L-BFGS, rebuilt from the current state every ``chunk``
     iterations (the memory is dropped at each rebuild)."""
 
@@ -386,6 +466,7 @@ def _restarted_plbfgs(lattice, grad_fn, x0, p, params, gtol, maxiter, chunk=300)
             gtol,
             jnp.minimum(chunk, maxiter - it),
             hinv=_preconditioner(lattice, p, params, x),
+            value_and_grad_fn=vg_fn,
         )
         return x, it + info.iterations, nge + info.grad_evals, info.grad_norm, k + 1
 
@@ -396,6 +477,9 @@ def _restarted_plbfgs(lattice, grad_fn, x0, p, params, gtol, maxiter, chunk=300)
 
 
 AUTO_SWITCH = 1000
+# Read when relax_free is traced. False restores the derivative-only line search of the
+# L-BFGS solvers (before the S3 diagnosis); scripts/s3_diagnosis.py compares the two.
+_DESCENT_LINE_SEARCH = True
 
 
 def _hess_blocks(lattice, params):
@@ -406,17 +490,32 @@ def _hess_blocks(lattice, params):
     return blocks
 
 
-def _auto(lattice, grad_fn, x0, p, params, gtol, maxiter):
+def _auto(lattice, grad_fn, x0, p, params, gtol, maxiter, vg_fn=None):
     """The default, descent first and Newton near the minimum (DESIGN.md section 3):
 
     1. L-BFGS preconditioned by the uniform-state operator, up to ``AUTO_SWITCH`` iterations
        (this alone converges every event of the crack-like and IP-like regimes measured);
     2. if not converged (the shear-band regime), projected Newton with sparse direct solves
        from the descended state, up to 50 iterations;
-    3. if Newton stalls, strip-preconditioned L-BFGS restarts for the remaining budget.
+    3. if Newton stalls, the L-BFGS of step 1 again from Newton's state, for the rest of the
+       ``maxiter`` budget.
+
+    Measured on the first S3 event at 40x40 (K = G = 1e3, docs/benchmarks.md): the minimum has
+    about 150 wet shear-band cells with ``b tr U`` between 0.9 and 1, within ``1e-6`` in tr U of
+    the edge of the C1 band of g, where the curvature of ``f~_e`` in tr U jumps from about
+    ``5e5`` to 0. Newton's quadratic model holds only inside that sliver, so step 2 (and
+    newton-tr) stalls there; at 24x24 step 2 converges after step 1. Step 3 was
+    strip-preconditioned restarts, which drop the L-BFGS memory every 300 iterations; on that
+    event they ended at max|grad| 8.4e-9 after 21009 iterations, the continuation converged
+    after 15924.
     """
     x, info = lbfgs_minimize(
-        grad_fn, x0, gtol, min(AUTO_SWITCH, maxiter), hinv=_preconditioner(lattice, p, params)
+        grad_fn,
+        x0,
+        gtol,
+        min(AUTO_SWITCH, maxiter),
+        hinv=_preconditioner(lattice, p, params),
+        value_and_grad_fn=vg_fn,
     )
 
     def newton_then_restart(x):
@@ -425,9 +524,16 @@ def _auto(lattice, grad_fn, x0, p, params, gtol, maxiter):
         )
 
         def restart(x):
-            x2, i2 = _restarted_plbfgs(lattice, grad_fn, x, p, params, gtol, maxiter)
-            # Where no phase converges (e.g. K = G = 1e3 on 40x40, where every solver measured
-            # drifts along zero-stiffness modes), return the state with the smaller gradient.
+            x2, i2 = lbfgs_minimize(
+                grad_fn,
+                x,
+                gtol,
+                jnp.maximum(maxiter - AUTO_SWITCH - it, 1),
+                hinv=_preconditioner(lattice, p, params),
+                value_and_grad_fn=vg_fn,
+            )
+            # Where no phase converges within the budget, return the state with the smaller
+            # gradient (every phase descends, so either has a lower J~ than the warm start).
             better = i2.grad_norm < gn
             return jnp.where(better, x2, x), RelaxInfo(
                 it + i2.iterations,
@@ -468,8 +574,12 @@ def relax_free(lattice, x0, phi, p, params, solver="auto", gtol=DEFAULT_GTOL, ma
         return mechanical_energy(lattice, free_to_full(lattice, x), phi, p, params)
 
     grad_fn = jax.grad(fun)
+    # The in-house L-BFGS solvers also test the energy decrease (Armijo, with a slack above
+    # rounding), so they are descent methods; see _line_search_armijo and the S3 section of
+    # docs/benchmarks.md.
+    vg_fn = jax.value_and_grad(fun) if _DESCENT_LINE_SEARCH else None
     if solver == "lbfgs":
-        return lbfgs_minimize(grad_fn, x0, gtol, maxiter)
+        return lbfgs_minimize(grad_fn, x0, gtol, maxiter, value_and_grad_fn=vg_fn)
     if solver == "newton":
         x, it, nge, gn = projected_newton(
             grad_fn, _hess_blocks(lattice, params), lattice, x0, gtol, maxiter
@@ -481,13 +591,18 @@ def relax_free(lattice, x0, phi, p, params, solver="auto", gtol=DEFAULT_GTOL, ma
         )
         return x, RelaxInfo(it, nge, gn, (gn <= gtol) & jnp.all(jnp.isfinite(x)))
     if solver == "plbfgs-restart":
-        return _restarted_plbfgs(lattice, grad_fn, x0, p, params, gtol, maxiter)
+        return _restarted_plbfgs(lattice, grad_fn, x0, p, params, gtol, maxiter, vg_fn=vg_fn)
     if solver == "auto":
-        return _auto(lattice, grad_fn, x0, p, params, gtol, maxiter)
+        return _auto(lattice, grad_fn, x0, p, params, gtol, maxiter, vg_fn=vg_fn)
     if solver in ("plbfgs", "plbfgs-strip"):
         x_strip = x0 if solver == "plbfgs-strip" else None
         return lbfgs_minimize(
-            grad_fn, x0, gtol, maxiter, hinv=_preconditioner(lattice, p, params, x_strip)
+            grad_fn,
+            x0,
+            gtol,
+            maxiter,
+            hinv=_preconditioner(lattice, p, params, x_strip),
+            value_and_grad_fn=vg_fn,
         )
     if solver in ("jaxopt-lbfgs", "jaxopt-ncg"):
         return _jaxopt_minimize(solver, fun, grad_fn, x0, gtol, maxiter)

@@ -1,0 +1,79 @@
+"""The L-BFGS line search must not climb (S3 diagnosis, docs/benchmarks.md).
+
+The derivative-only strong-Wolfe search accepted any point with ``|phi'(a)| <= c2 |phi'(0)|``,
+also one past a barrier, higher than the start; on the shear-band scenario S3 this made L-BFGS
+raise J~ on many iterations and wander. The search now also requires a sufficient decrease.
+"""
+
+import importlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxcrack as jc
+from jaxcrack import analytic
+from jaxcrack.energy import free_to_full, full_to_free, mechanical_energy
+
+R = importlib.import_module("jaxcrack.relax")
+
+
+def _f(x):
+    # f'(x) = -(6x - 1)(x - 1): a minimum at 1/6, a maximum at 1 with f(1) = 0.5 > f(0) = 0.
+    x = x[0]
+    return -x + 3.5 * x**2 - 2.0 * x**3
+
+
+def test_old_search_accepts_a_maximum_new_search_does_not():
+    x = jnp.zeros(1)
+    g = jax.grad(_f)
+    d = -g(x)
+    dphi0 = jnp.vdot(g(x), d)
+    a_old, g_old, _, ok_old = R._line_search(g, x, d, dphi0, jnp.ones(()))
+    # The unit step lands on the maximum: phi'(1) = 0 passes the curvature test.
+    assert bool(ok_old) and float(a_old) == 1.0 and float(_f(x + a_old * d)) == 0.5
+    a, f, g_new, _, ok = R._line_search_armijo(
+        jax.value_and_grad(_f), g, x, d, dphi0, jnp.ones(()), _f(x)
+    )
+    assert bool(ok)
+    assert abs(float(f) - float(_f(x + a * d))) < 1e-15 and float(f) < 0.0
+    assert abs(float(jnp.vdot(g_new, d))) <= 0.9 * abs(float(dphi0))
+
+
+def test_lbfgs_with_values_finds_the_minimum_not_the_maximum():
+    g = jax.grad(_f)
+    ident = lambda q: q  # noqa: E731
+    x_old, info_old = R.lbfgs_minimize(g, jnp.zeros(1), 1e-12, 50, hinv=ident)
+    assert bool(info_old.converged) and abs(float(x_old[0]) - 1.0) < 1e-12  # the maximum
+    x, info = R.lbfgs_minimize(
+        g, jnp.zeros(1), 1e-12, 50, hinv=ident, value_and_grad_fn=jax.value_and_grad(_f)
+    )
+    assert bool(info.converged) and abs(float(x[0]) - 1.0 / 6.0) < 1e-10
+
+
+def test_plbfgs_descends_monotonically_in_the_shear_band_regime():
+    """S3 parameters (K = G = 1e3) on 10x10, one surface cell dried at the uniaxial state."""
+    lat = jc.TriangularLattice(10, 10)
+    prm = jc.Params(1e3, 1e3, 1e-3)
+    p = 1.0178
+    phi = jnp.zeros(lat.num_cells).at[4].set(1.0)
+    x0 = full_to_free(lat, analytic.uniaxial_displacement(lat, p, 1e3, 1e3))
+
+    def fun(x):
+        return mechanical_energy(lat, free_to_full(lat, x), phi, p, prm)
+
+    hinv = R._preconditioner(lat, p, prm)
+    run = jax.jit(
+        lambda k: R.lbfgs_minimize(
+            jax.grad(fun), x0, 1e-9, k, hinv=hinv, value_and_grad_fn=jax.value_and_grad(fun)
+        )
+    )
+    E = [float(fun(x0))]
+    for k in range(1, 31):
+        x, info = run(k)
+        E.append(float(fun(x)))
+    slack = R._ARMIJO_FTOL * (1 + abs(E[0]))
+    assert np.all(np.diff(E) <= slack), np.diff(E).max()
+    u, info = jc.relax(lat, free_to_full(lat, x0), phi, p, prm, solver="plbfgs")
+    assert bool(info.converged)
+    assert float(mechanical_energy(lat, u, phi, p, prm)) < E[0]
