@@ -1112,8 +1112,9 @@ _DOC_ARGS = """
         and an explicit ``p_max``; the hardness condition is then not enforced, since a dry
         region can grow where the first invasion cannot happen. Default: all wet.
       p_start: with ``initial_phi`` only: relax the undeformed lattice at this pressure
-        (rounded down to the grid ``n dp``, as ``p_max`` is) and go on from there; default 0. With ``p_max`` equal
-        to it the run stays at one pressure: it ends once no interface cell is unstable there.
+        (rounded down to the grid ``n dp``, as ``p_max`` is) and go on from there; default 0.
+        With ``p_max`` equal to it the run stays at one pressure: it ends once no interface
+        cell is unstable there.
 """
 
 
