@@ -201,7 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="make the figures of a run",
         description=(
             "Write the figures of the run in DIR (also an unfinished one): snapshot (Fig. 3 "
-            "style), snapshots, drying_curves (Fig. 2), delta_x (Fig. 6), and optionally a "
+            "style), snapshots, drying_curves (Fig. 2), delta_x (Fig. 5), and optionally a "
             "frame sequence and an animated GIF of the snapshots."
         ),
     )

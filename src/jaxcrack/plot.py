@@ -308,7 +308,7 @@ def _first_per_x0(X0, X1):
 
 
 def plot_delta_x(results_or_result, ax=None, x0_max: float = 1.0):
-    """``Delta X = sqrt(2 X_1 - X_0^2)`` against ``X_0`` on log-log axes (paper, Fig. 6).
+    """``Delta X = sqrt(2 X_1 - X_0^2)`` against ``X_0`` on log-log axes (paper, Fig. 5).
 
     With several results, ``X_1`` is averaged over runs at equal ``X_0`` (the paper averages
     ``X_1`` over eight runs), using the first event of each run that reaches that ``X_0``; the
@@ -489,7 +489,7 @@ def save_run_figures(
 ) -> list[Path]:
     """Write the figures of one run into ``folder``: ``snapshot`` (final state, Fig. 3
     style), ``snapshots`` (up to four states), ``drying_curves`` (Fig. 2), ``delta_x``
-    (Fig. 6) in each of ``formats``; with ``frames`` also ``frames/frame-NNNN.png``, with
+    (Fig. 5) in each of ``formats``; with ``frames`` also ``frames/frame-NNNN.png``, with
     ``movie`` also ``snapshots.gif``. Returns the paths written."""
     folder = Path(os.fspath(folder))
     written = []
