@@ -51,11 +51,13 @@ P_BRACKET = (0.25, 2.5)
 
 SCALES = {
     # sizes nx (ny = 2 nx), nu values, bisection steps after the bracket
-    "smoke": dict(nx=(5, 6), nus=(2.0,), steps=2),
+    "smoke": dict(nx=(5, 6), nus=(2.0,), steps=2, energy_nx=(5, 6)),
     # nu = 3/2 is left out of the small set: at K = G = 1 its relaxations mostly fail to
     # converge (68 of 72 events on 9x18 at p = 0.25, 19 minutes for that one run).
-    "small": dict(nx=(9, 13, 17), nus=(2.0,), steps=7),
-    "paper": dict(nx=(9, 13, 17, 25, 33, 49, 65), nus=(2.0, 1.5), steps=10),
+    "small": dict(nx=(9, 13, 17), nus=(2.0,), steps=7, energy_nx=(9, 13, 17, 21, 25)),
+    "paper": dict(
+        nx=(9, 13, 17, 25, 33, 49, 65), nus=(2.0, 1.5), steps=10, energy_nx=(9, 17, 25, 33, 49, 65)
+    ),
 }
 
 
@@ -154,6 +156,59 @@ def threshold(nx, nu, steps, args):
     )
 
 
+def energy_crossover(nx, nu, steps=9, bracket=(0.1, 1.5)):
+    """The pressure above which the divided layer has the lower energy: the Griffith side.
+
+    Both states are relaxed from the undeformed lattice at fixed ``p`` with ``phi`` fixed: the
+    initial crack (``L = H/2``) and a crack through the whole depth (``initial_crack(lattice,
+    H)``, its continuation). ``J~`` (eq. J:elastic:scaled, :func:`jaxcrack.energy`) includes
+    the drying cost ``gamma_m`` of the extra cells. A bisection in ``log p`` on a fixed bracket
+    finds the sign change of ``J(divided) - J(cracked)``; no flip rule is involved.
+    """
+    import jax.numpy as jnp
+
+    lat = jc.TriangularLattice(nx, 2 * nx)
+    gamma = jc.random_gamma(0, lat, DGAMMA)
+    prm = jc.Params(K, G, DGAMMA, nu=nu)
+    half = jnp.asarray(initial_crack(lat, CRACK_FRACTION * lat.H))
+    full = jnp.asarray(initial_crack(lat, lat.H))
+    u0 = jnp.zeros((lat.num_vertices, 2))
+    conv, gnorm = [], []
+
+    def gap(p):
+        E = []
+        for phi in (half, full):
+            u, info = jc.relax(lat, u0, phi, p, prm)
+            E.append(float(jc.energy(lat, u, phi, p, gamma, prm)))
+            conv.append(bool(info.converged))
+            gnorm.append(float(info.grad_norm))
+        return E[1] - E[0]
+
+    lo, hi = bracket
+    t = time.time()
+    if gap(lo) < 0 or gap(hi) > 0:
+        raise RuntimeError(f"nx={nx}, nu={nu}: no energy crossover inside p in {bracket}")
+    for _ in range(steps):
+        mid = math.sqrt(lo * hi)
+        if gap(mid) < 0:
+            hi = mid
+        else:
+            lo = mid
+    print(f"  energy crossover nx={nx} nu={nu:g}: p in [{lo:.4f}, {hi:.4f}]", flush=True)
+    return dict(
+        nx=nx,
+        H=lat.H,
+        nu=nu,
+        p_lo=lo,
+        p_hi=hi,
+        p_star=math.sqrt(lo * hi),
+        relaxations=len(conv),
+        nonconverged=int(np.sum(~np.asarray(conv))),
+        max_grad_norm=max(gnorm),
+        wall_s=time.time() - t,
+    )
+
+
 def fit_exponent(rows):
     H = np.array([r["H"] for r in rows])
     p = np.array([r["p_star"] for r in rows])
@@ -170,7 +225,7 @@ def fit_exponent(rows):
     return float(coef[0]), err
 
 
-def plot(args, by_nu):
+def plot(args, by_nu, energy_rows):
     fig = common.figure((5.0, 3.8))
     ax = fig.add_subplot()
     for (nu, rows), mk in zip(by_nu.items(), "os^", strict=False):
@@ -190,10 +245,20 @@ def plot(args, by_nu):
             label=rf"$\nu={nu:g}$: measured (slope {rows[0]['slope']:.2f}); "
             rf"-- Sec. V C ($-{nu:g}/({nu:g}+1)={-nu / (nu + 1):.2f}$)",
         )
+    for nu, rows in energy_rows.items():
+        H = np.array([r["H"] for r in rows])
+        p = np.array([r["p_star"] for r in rows])
+        ax.plot(
+            H,
+            p,
+            "D",
+            mfc="none",
+            label=rf"$\nu={nu:g}$: energy crossover (slope {rows[0]['slope']:.2f})",
+        )
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("layer thickness $H$")
-    ax.set_ylabel(r"smallest dividing pressure $\tilde p^*$")
+    ax.set_ylabel(r"dividing pressure $\tilde p^*$")
     ax.set_title(rf"initial crack $L=H/2$, $\tilde K=\tilde G={K:g}$", fontsize=9)
     ax.legend(fontsize=6.5)
     return fig
@@ -210,7 +275,14 @@ def main(argv=None):
         for r in rows:
             r["slope"], r["slope_err"] = slope, err
         by_nu[nu] = rows
-    fig = plot(args, by_nu)
+    energy_rows = {}
+    for nu in cfg["nus"]:
+        rows = [energy_crossover(nx, nu) for nx in cfg["energy_nx"]]
+        slope, err = fit_exponent(rows)
+        for r in rows:
+            r["slope"], r["slope_err"] = slope, err
+        energy_rows[nu] = rows
+    fig = plot(args, by_nu, energy_rows)
     common.write_png(args, NAME, fig)
     summary = {
         str(nu): dict(
@@ -231,8 +303,14 @@ def main(argv=None):
         # wall_s is this invocation (cached runs cost nothing); compute_s sums the runs.
         compute_s=sum(x["wall_s"] for rows in by_nu.values() for r in rows for x in r["runs"]),
         rows={str(nu): rows for nu, rows in by_nu.items()},
+        energy_crossover={str(nu): rows for nu, rows in energy_rows.items()},
     )
     common.write_json(args, NAME, data, t0)
+    for nu, rows in energy_rows.items():
+        print(
+            f"nu={nu}: energy crossover slope {rows[0]['slope']:.3f} +- "
+            f"{rows[0]['slope_err']:.3f}, p* {[round(r['p_star'], 4) for r in rows]}"
+        )
     for nu, s in summary.items():
         print(
             f"nu={nu}: slope {s['slope']:.3f} +- {s['slope_err']:.3f} "
