@@ -57,17 +57,8 @@ def smoothed_g(x, nu: float, b: float):
       x: volumetric strain ``tr U`` (any shape).
       nu, b: static Python floats.
     """
-    s = b * x
-    t = jnp.clip((s + 1.0) / 2.0, 0.0, 1.0)
-    if nu <= 2.0:
-        q = (1.0 - t) ** 2 * (1.0 + 2.0 * (2.0 - nu) * t)
-    else:
-        q = (1.0 - t) ** (2.0 * (nu - 1.0))
-    band = b ** (1.0 - nu) * q
-    # The where keeps the power of a negative base out of the gradient of the other branches.
-    neg = jnp.where(s < -1.0, -x, 1.0)
-    power = neg if nu == 2.0 else neg ** (nu - 1.0)
-    return jnp.where(s < -1.0, power, jnp.where(s > 1.0, 0.0, band))
+    # One implementation of the branches; the unused slope is dead code under jit.
+    return _g_and_slope(x, nu, b)[0]
 
 
 def displacement_gradient(lattice: TriangularLattice, u):
@@ -156,6 +147,17 @@ def _corners(lattice: TriangularLattice, u):
     return tuple(ux[i] for i in idx) + tuple(uy[i] for i in idx)
 
 
+def _corner_gradient(ax, bx, cx, ay, by, cy):
+    """``(dxx, dxy, dyx, dyy, sgn)``: the displacement gradient ``d u_alpha / d x_beta`` of
+    each cell from its corner displacements (each ``(M,)``), and the per-cell sign
+    ``sgn = +-1/(sqrt(3)/2)`` of the x-derivative (``+`` for down cells, even ``m``)."""
+    m = jax.lax.iota(jnp.int32, ax.shape[-1])
+    sgn = jnp.where(m % 2 == 0, 1.0 / _ROW, -1.0 / _ROW).astype(ax.dtype)
+    dxx = sgn * (cx - 0.5 * (ax + bx))
+    dyx = sgn * (cy - 0.5 * (ay + by))
+    return dxx, bx - ax, dyx, by - ay, sgn
+
+
 def _corner_invariants(ax, bx, cx, ay, by, cy):
     """``(tr U, |dev U|^2)``, each ``(M,)``, from the corner displacements (each ``(M,)``).
 
@@ -164,12 +166,7 @@ def _corner_invariants(ax, bx, cx, ay, by, cy):
     ``du/dy = u_b - u_a`` and ``du/dx = +-(u_c - (u_a + u_b)/2) / (sqrt(3)/2)`` with no
     per-cell shape-gradient table (test_energy checks it against ``shape_gradients``).
     """
-    m = jax.lax.iota(jnp.int32, ax.shape[-1])
-    sgn = jnp.where(m % 2 == 0, 1.0 / _ROW, -1.0 / _ROW).astype(ax.dtype)
-    dxx = sgn * (cx - 0.5 * (ax + bx))
-    dyx = sgn * (cy - 0.5 * (ay + by))
-    dxy = bx - ax
-    dyy = by - ay
+    dxx, dxy, dyx, dyy, _ = _corner_gradient(ax, bx, cx, ay, by, cy)
     tr = dxx + dyy
     exy = 0.5 * (dxy + dyx)
     dev2 = 0.5 * (dxx - dyy) ** 2 + 2.0 * exy**2
@@ -204,7 +201,8 @@ def _mech(lattice, nu, b, u, phi, p, K, G):
 
 
 def _g_and_slope(x, nu: float, b: float):
-    """:func:`smoothed_g` and its derivative ``g'(x)``, written out (same branches)."""
+    """:func:`smoothed_g` and its derivative ``g'(x)``, written out (the branches of its
+    docstring)."""
     s = b * x
     t = jnp.clip((s + 1.0) / 2.0, 0.0, 1.0)
     w = 1.0 - t
@@ -218,6 +216,7 @@ def _g_and_slope(x, nu: float, b: float):
         dq = -k * w ** (k - 1.0)
     scale = b ** (1.0 - nu)
     band, dband = scale * q, scale * (0.5 * b) * dq
+    # The where keeps the power of a negative base out of the gradient of the other branches.
     neg = jnp.where(s < -1.0, -x, 1.0)
     if nu == 2.0:
         power, dpower = neg, -1.0
@@ -236,13 +235,7 @@ def _corner_forces(dV, nu, b, corners, phi, p, K, G):
     ``e_dev = dV g G``; the corner forces follow from the two shape-gradient patterns. Short
     per-cell expressions matter: XLA:CPU evaluates them once per corner.
     """
-    ax, bx, cx, ay, by, cy = corners
-    m = jax.lax.iota(jnp.int32, ax.shape[-1])
-    sgn = jnp.where(m % 2 == 0, 1.0 / _ROW, -1.0 / _ROW).astype(ax.dtype)
-    dxx = sgn * (cx - 0.5 * (ax + bx))
-    dyx = sgn * (cy - 0.5 * (ay + by))
-    dxy = bx - ax
-    dyy = by - ay
+    dxx, dxy, dyx, dyy, sgn = _corner_gradient(*corners)
     tr = dxx + dyy
     d = dxx - dyy
     exy2 = dxy + dyx  # 2 exy
