@@ -52,12 +52,12 @@ import jaxcrack as jc  # noqa: E402
 from jaxcrack import analytic  # noqa: E402
 from jaxcrack.energy import elastic_density, free_to_full, full_to_free  # noqa: E402
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+# The harness's bandwidth measurement, so both scripts state the bound the same way.
+from bench_relax import block, copy_bandwidth, log  # noqa: E402
+
 E = importlib.import_module("jaxcrack.energy")
 relax_mod = importlib.import_module("jaxcrack.relax")
-
-
-def log(*a):
-    print(*a, file=sys.stderr, flush=True)
 
 
 def loadavg():
@@ -65,23 +65,6 @@ def loadavg():
         return os.getloadavg()[0]
     except OSError:
         return None
-
-
-def block(t):
-    return jax.block_until_ready(t)
-
-
-def copy_bandwidth(nbytes, reps):
-    """Bytes per second of ``np.copyto`` (read + write counted), as in bench_relax.py."""
-    src = np.random.default_rng(0).random(max(nbytes // 8, 1))
-    dst = np.empty_like(src)
-    np.copyto(dst, src)
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        np.copyto(dst, src)
-        ts.append(time.perf_counter() - t)
-    return 2 * src.nbytes / float(np.median(ts))
 
 
 # ------------------------------------------------------------------------------------------
