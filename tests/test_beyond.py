@@ -49,3 +49,20 @@ def test_hertz_sweep_spec_is_valid_and_covers_both_exponents(scale):
         assert p.params["G"] / p.params["K"] == pytest.approx(
             min(cfg["GK"], key=lambda g: abs(g - p.params["G"] / p.params["K"]))
         )
+
+
+def test_log_bisection_brackets_the_threshold_and_refuses_a_bad_bracket():
+    bic = importlib.import_module("beyond_initial_crack")
+    seen = []
+
+    def above(p):
+        seen.append(p)
+        return p >= 0.7
+
+    lo, hi = bic.log_bisect(above, 0.25, 2.5, 7, "test")
+    assert lo < 0.7 <= hi and hi / lo == pytest.approx(10 ** (1 / 128))
+    assert seen[:2] == [0.25, 2.5] and len(seen) == 9
+    with pytest.raises(RuntimeError, match="bottom of the bracket"):
+        bic.log_bisect(above, 0.8, 2.5, 3, "test")
+    with pytest.raises(RuntimeError, match="top of the bracket"):
+        bic.log_bisect(above, 0.25, 0.5, 3, "test")

@@ -100,6 +100,24 @@ def outcome_at(lat, gamma, phi0, p, nu, dp):
     )
 
 
+def log_bisect(above, lo, hi, steps, what):
+    """Bisection in ``log p`` for the pressure where ``above(p)`` turns True: the final
+    ``(lo, hi)`` bracket. The bracket is fixed in absolute p by the caller, never placed around
+    the prediction: a bracket scaled with the prediction would hand its H-dependence to the
+    measurement. ``what`` names the condition in the error raised when the bracket is wrong."""
+    if above(lo):
+        raise RuntimeError(f"{what} already at p = {lo}, the bottom of the bracket")
+    if not above(hi):
+        raise RuntimeError(f"{what} not even at p = {hi}, the top of the bracket")
+    for _ in range(steps):
+        mid = math.sqrt(lo * hi)
+        if above(mid):
+            hi = mid
+        else:
+            lo = mid
+    return lo, hi
+
+
 def threshold(nx, nu, steps, args):
     """Bisection in ``log p`` for the smallest dividing pressure of an ``nx x 2nx`` layer."""
     lat = jc.TriangularLattice(nx, 2 * nx)
@@ -128,19 +146,7 @@ def threshold(nx, nu, steps, args):
         )
         return r["outcome"] == "divides"
 
-    # The bracket and the bisection are fixed in absolute p, not placed around the prediction:
-    # a bracket scaled with the prediction would hand its H-dependence to the measurement.
-    lo, hi = P_BRACKET
-    if test(lo):
-        raise RuntimeError(f"nx={nx}, nu={nu}: the crack already divides at p = {lo}")
-    if not test(hi):
-        raise RuntimeError(f"nx={nx}, nu={nu}: the crack does not divide even at p = {hi}")
-    for _ in range(steps):
-        mid = math.sqrt(lo * hi)
-        if test(mid):
-            hi = mid
-        else:
-            lo = mid
+    lo, hi = log_bisect(test, *P_BRACKET, steps, f"nx={nx}, nu={nu}: the crack divides")
     return dict(
         nx=nx,
         ny=2 * nx,
@@ -184,16 +190,10 @@ def energy_crossover(nx, nu, steps=9, bracket=(0.1, 1.5)):
             gnorm.append(float(info.grad_norm))
         return E[1] - E[0]
 
-    lo, hi = bracket
     t = time.time()
-    if gap(lo) < 0 or gap(hi) > 0:
-        raise RuntimeError(f"nx={nx}, nu={nu}: no energy crossover inside p in {bracket}")
-    for _ in range(steps):
-        mid = math.sqrt(lo * hi)
-        if gap(mid) < 0:
-            hi = mid
-        else:
-            lo = mid
+    lo, hi = log_bisect(
+        lambda p: gap(p) < 0, *bracket, steps, f"nx={nx}, nu={nu}: the divided layer is lower"
+    )
     print(f"  energy crossover nx={nx} nu={nu:g}: p in [{lo:.4f}, {hi:.4f}]", flush=True)
     return dict(
         nx=nx,
@@ -223,6 +223,14 @@ def fit_exponent(rows):
     else:
         err = float("nan")
     return float(coef[0]), err
+
+
+def with_slope(rows):
+    """``rows`` with the fitted exponent of :func:`fit_exponent` stored on each row."""
+    slope, err = fit_exponent(rows)
+    for r in rows:
+        r["slope"], r["slope_err"] = slope, err
+    return rows
 
 
 def plot(args, by_nu, energy_rows):
@@ -268,20 +276,13 @@ def main(argv=None):
     args = common.parse(__doc__.split("\n\n")[0], argv)
     t0 = time.time()
     cfg = SCALES[args.scale]
-    by_nu = {}
-    for nu in cfg["nus"]:
-        rows = [threshold(nx, nu, cfg["steps"], args) for nx in cfg["nx"]]
-        slope, err = fit_exponent(rows)
-        for r in rows:
-            r["slope"], r["slope_err"] = slope, err
-        by_nu[nu] = rows
-    energy_rows = {}
-    for nu in cfg["nus"]:
-        rows = [energy_crossover(nx, nu) for nx in cfg["energy_nx"]]
-        slope, err = fit_exponent(rows)
-        for r in rows:
-            r["slope"], r["slope_err"] = slope, err
-        energy_rows[nu] = rows
+    by_nu = {
+        nu: with_slope([threshold(nx, nu, cfg["steps"], args) for nx in cfg["nx"]])
+        for nu in cfg["nus"]
+    }
+    energy_rows = {
+        nu: with_slope([energy_crossover(nx, nu) for nx in cfg["energy_nx"]]) for nu in cfg["nus"]
+    }
     fig = plot(args, by_nu, energy_rows)
     common.write_png(args, NAME, fig)
     summary = {
