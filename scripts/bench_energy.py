@@ -7,7 +7,7 @@ noisy shared machine; medians are reported.
 Variants of ``value_and_grad`` of :func:`jaxcrack.mechanical_energy` in the free-vertex vector:
 
 - ``old``: plain autodiff of the ``(M, 3)`` int64 gather ``u[cells]`` and the per-cell
-  shape-gradient table (``energy._mechanical_energy_autodiff``, the implementation before);
+  shape-gradient table (``energy.mechanical_energy_autodiff``, the implementation before);
   its backward pass is a scatter-add of ``(M, 3, 2)`` corner forces.
 - ``old-int32``: the same with an int32 cell table (idea 2 alone).
 - ``soa-autodiff``: six 1-D scalar gathers (x and y components apart, int32), the displacement
@@ -39,7 +39,6 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 import argparse  # noqa: E402
-import importlib  # noqa: E402
 import json  # noqa: E402
 import os  # noqa: E402
 import sys  # noqa: E402
@@ -50,14 +49,13 @@ import numpy as np  # noqa: E402
 
 import jaxcrack as jc  # noqa: E402
 from jaxcrack import analytic  # noqa: E402
-from jaxcrack.energy import elastic_density, free_to_full, full_to_free  # noqa: E402
+from jaxcrack import mechanics as E  # noqa: E402
+from jaxcrack import relaxation as relax_mod  # noqa: E402
+from jaxcrack.mechanics import elastic_density, free_to_full, full_to_free  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 # The harness's bandwidth measurement, so both scripts state the bound the same way.
 from bench_relax import block, copy_bandwidth, log  # noqa: E402
-
-E = importlib.import_module("jaxcrack.energy")
-relax_mod = importlib.import_module("jaxcrack.relax")
 
 
 def loadavg():
@@ -89,7 +87,7 @@ def soa_autodiff(lat, u, phi, p, params):
 
 
 VARIANTS = {
-    "old": E._mechanical_energy_autodiff,
+    "old": E.mechanical_energy_autodiff,
     "old-int32": old_int32,
     "soa-autodiff": soa_autodiff,
     "new": jc.mechanical_energy,
@@ -236,9 +234,9 @@ def relax_bench(rounds, quick):
     phi = np.zeros(lat.num_cells)
     phi[int(ev.cell[0])] = float(ev.dry[0])
     u0 = np.asarray(u_init) * (pk / p0) ** (1.0 / params.nu)
-    impl = {"old": E._mechanical_energy_autodiff, "new": E.mechanical_energy}
+    impl = {"old": E.mechanical_energy_autodiff, "new": E.mechanical_energy}
     # One ahead-of-time executable per energy, each traced with its energy swapped into
-    # jaxcrack.relax (the jit caches cleared in between); then the calls are interleaved.
+    # jaxcrack.relaxation (the jit caches cleared in between); then the calls are interleaved.
     u0 = jnp.asarray(u0)
     exe = {}
     try:

@@ -45,7 +45,6 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 import argparse  # noqa: E402
-import importlib  # noqa: E402
 import json  # noqa: E402
 import os  # noqa: E402
 import platform  # noqa: E402
@@ -60,9 +59,7 @@ import numpy as np  # noqa: E402
 
 import jaxcrack as jc  # noqa: E402
 from jaxcrack import analytic  # noqa: E402
-
-relax_mod = importlib.import_module("jaxcrack.relax")  # jaxcrack.relax is also a function
-from jaxcrack.energy import free_to_full, full_to_free  # noqa: E402
+from jaxcrack.mechanics import free_to_full, full_to_free  # noqa: E402
 
 SCENARIOS = {
     "S1": dict(nx=40, ny=40, K=1e4, G=1e3, dgamma=1e-3, events=200),
@@ -991,13 +988,13 @@ def csv(s):
 
 
 def main(argv=None):
-    solvers_all = [s for s in relax_mod.SOLVERS if s != "auto"]
+    solvers_all = [s for s in jc.SOLVERS if s != "auto"]
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenarios", default="S1,S2,S3,S4,micro", help="S1,S2,S3,S4,micro")
     ap.add_argument(
         "--solvers",
         default=",".join(solvers_all),
-        help="solvers for S1-S3 (default: jaxcrack.relax.SOLVERS less 'auto')",
+        help="solvers for S1-S3 (default: jaxcrack.SOLVERS less 'auto')",
     )
     ap.add_argument(
         "--reference-solver",
@@ -1012,7 +1009,7 @@ def main(argv=None):
     )
     ap.add_argument("--s4-solvers", default=",".join(S4_SOLVERS), help="solvers for S4")
     ap.add_argument("--events", type=int, default=None, help="override every scenario's events")
-    ap.add_argument("--gtol", type=float, default=relax_mod.DEFAULT_GTOL)
+    ap.add_argument("--gtol", type=float, default=jc.DEFAULT_GTOL)
     ap.add_argument("--maxiter", type=int, default=20000, help="per-relaxation iteration cap")
     ap.add_argument("--slow-solvers", default=",".join(SLOW_SOLVERS))
     ap.add_argument(
@@ -1037,12 +1034,10 @@ def main(argv=None):
     args.s4_solvers = csv(args.s4_solvers)
     args.slow_solvers = csv(args.slow_solvers)
     unknown = [
-        s
-        for s in args.solvers + args.s4_solvers + [args.reference_solver]
-        if s not in relax_mod.SOLVERS
+        s for s in args.solvers + args.s4_solvers + [args.reference_solver] if s not in jc.SOLVERS
     ]
     if unknown:
-        ap.error(f"unknown solvers {unknown}; available {list(relax_mod.SOLVERS)}")
+        ap.error(f"unknown solvers {unknown}; available {list(jc.SOLVERS)}")
     scen = csv(args.scenarios)
     table = QUICK_SCENARIOS if args.quick else SCENARIOS
     bad = [s for s in scen if s not in table and s != "micro"]
@@ -1059,7 +1054,7 @@ def main(argv=None):
         gtol=args.gtol,
         maxiter=args.maxiter,
         solvers=args.solvers,
-        solvers_available=list(relax_mod.SOLVERS),
+        solvers_available=list(jc.SOLVERS),
         slow_solvers=args.slow_solvers,
         max_events_slow=args.max_events_slow,
         quick=args.quick,

@@ -32,11 +32,12 @@ For each regime ``(K, G)``, lattice size and seed:
    cost (gradient evaluations per event: the post-flip relaxation alone, and including the
    pressure steps).
 
-All of parts 0-3 use ``--solver``. The default is ``"plbfgs"``: the package default ``"auto"``
-runs exactly ``plbfgs`` for its first ``AUTO_SWITCH`` (1000) iterations and only then switches to
-Newton, and every relaxation of this study converges in well under 1000 iterations, so ``auto``
-gives the same numbers (checked with ``--quick --solver auto``), while its host-side Newton branch
-makes compilation about twice as slow. Pass ``--solver auto`` to study the default itself.
+All of parts 0-3 use ``--solver``. The default is ``"plbfgs"``: the package default ``"auto"`` runs
+exactly ``plbfgs`` for its first ``RelaxOptions.auto_switch`` (1000) iterations and only then
+switches to Newton, and every relaxation of this study converges in well under 1000 iterations, so
+``auto`` gives the same numbers (checked with ``--quick --solver auto``), while its host-side
+Newton branch makes compilation about twice as slow.
+Pass ``--solver auto`` to study the default itself.
 
 4. **Solver floors** (first regime/size/seed; ``--no-floors`` skips it): each solver run with
    an unreachable gtol (1e-16, capped iterations) on a few reference states; the smallest
@@ -71,7 +72,7 @@ import numpy as np  # noqa: E402
 
 import jaxcrack as jc  # noqa: E402
 from jaxcrack import analytic  # noqa: E402
-from jaxcrack.invasion import interface_masks  # noqa: E402
+from jaxcrack.flip_rule import interface_masks  # noqa: E402
 
 REGIMES = {"A": (1e4, 1e3), "B": (1e5, 2e4)}
 DGAMMA = 1e-3

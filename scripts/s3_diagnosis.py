@@ -9,8 +9,8 @@ Parts (``--parts``, comma separated):
 
 - ``uphill``: the first ``--iters`` iterations of plbfgs (L-BFGS, uniform-state H0) with the
   derivative-only line search used before the fix and with the Armijo test now used
-  (``relax._DESCENT_LINE_SEARCH``): energy change per iteration, max|grad| and where it is, wet
-  cells expanded past ``tr U = 1/b``. The old search accepts steps that *raise* J~.
+  (``RelaxOptions.descent_line_search``): energy change per iteration, max|grad| and where it
+  is, wet cells expanded past ``tr U = 1/b``. The old search accepts steps that *raise* J~.
 - ``descent``: both variants to ``--maxiter`` (converged?, J~, iterations, evaluations), the
   lower bound of J~ (each wet cell's energy is at least ``-2 p t*/3 dV`` with
   ``t* = sqrt(2p/3K)``, each dry cell's at least 0), and the largest displacement change.
@@ -36,7 +36,6 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 import argparse  # noqa: E402
-import importlib  # noqa: E402
 import time  # noqa: E402
 import warnings  # noqa: E402
 
@@ -45,20 +44,23 @@ import numpy as np  # noqa: E402
 
 import jaxcrack as jc  # noqa: E402
 from jaxcrack import analytic  # noqa: E402
-from jaxcrack.energy import (  # noqa: E402
+from jaxcrack.lbfgs import lbfgs_minimize  # noqa: E402
+from jaxcrack.mechanics import (  # noqa: E402
     free_to_full,
     full_to_free,
     mechanical_energy,
     strain_invariants,
 )
+from jaxcrack.solvers import preconditioner  # noqa: E402
 
-R = importlib.import_module("jaxcrack.relax")
+# The Armijo slack of the runs (RelaxOptions.armijo_ftol).
+FTOL = jc.RelaxOptions().armijo_ftol
 
 
-def set_descent(on: bool):
-    """Switch the L-BFGS line search (read at trace time, so drop compiled functions)."""
-    R._DESCENT_LINE_SEARCH = on
-    jax.clear_caches()
+def relax_options(solver: str, descent: bool) -> jc.RelaxOptions:
+    """The relaxation options with the new (Armijo + curvature) or the old (curvature only)
+    L-BFGS line search; a field of the options, so each choice compiles on its own."""
+    return jc.RelaxOptions(solver, descent_line_search=descent)
 
 
 def first_event(n, K, G, seed=0):
@@ -88,15 +90,15 @@ class Problem:
         self.fun = jax.jit(fun)
         self.grad = jax.grad(fun)
         self.vg = jax.value_and_grad(fun)
-        self.hinv = R._preconditioner(lat, p, params)
+        self.hinv = preconditioner(lat, p, params)
         self.inv = jax.jit(lambda x: strain_invariants(lat, free_to_full(lat, x)))
         self._fun = fun
 
     def plbfgs(self, descent):
         vg = self.vg if descent else None
         return jax.jit(
-            lambda x0, k: R.lbfgs_minimize(
-                self.grad, x0, 1e-9, k, hinv=self.hinv, value_and_grad_fn=vg
+            lambda x0, k: lbfgs_minimize(
+                self.grad, x0, 1e-9, k, hinv=self.hinv, value_and_grad_fn=vg, armijo_ftol=FTOL
             )
         )
 
@@ -201,8 +203,17 @@ def part_s1(n_events):
     lat = jc.TriangularLattice(40, 40)
     params = jc.Params(K=1e4, G=1e3, dgamma=1e-3)
     gamma = jc.random_gamma(0, lat, params.dgamma)
-    set_descent(False)
-    res = jc.simulate(lat, gamma, params, max_events=n_events, snapshot_every=1, progress=False)
+    # The reference trajectory is the old search's (the warm starts below come from it).
+    runner = jc.Runner(
+        lat,
+        gamma,
+        params,
+        options=jc.RunOptions(max_events=n_events, snapshot_every=1, solver="auto"),
+        relax_options=relax_options("auto", False),
+    )
+    while not runner.finished:
+        runner.step()
+    res = runner.results()[0]
     snaps = {s.event: s for s in res.snapshots}
     p0 = res.onset_index * float(params.dp)
     prev_u = np.asarray(analytic.uniaxial_displacement(lat, p0, params.K, params.G, params.nu))
@@ -221,11 +232,10 @@ def part_s1(n_events):
     )
     rows = {}
     for descent in (False, True):
-        set_descent(descent)
         for solver in ("plbfgs", "auto"):
             ev, conv, trs, t0 = [], [], [], time.perf_counter()
             for u0, phi, p in warm:
-                u, info = jc.relax(lat, u0, phi, p, params, solver=solver)
+                u, info = jc.relax(lat, u0, phi, p, params, options=relax_options(solver, descent))
                 ev.append(int(info.grad_evals))
                 conv.append(bool(info.converged))
                 trs.append(np.asarray(jc.volumetric_strain(lat, u)))
@@ -289,7 +299,6 @@ def main(argv=None):
             part_minimum(pb, res[True][0], args.max_dense)
     if "s1" in parts:
         part_s1(args.s1_events)
-    set_descent(True)
 
 
 if __name__ == "__main__":

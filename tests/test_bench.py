@@ -3,12 +3,13 @@
 No timing assertions: benchmarks are not timed tests (issue 4).
 """
 
-import importlib
 import json
 import os
 import subprocess
 import sys
 from pathlib import Path
+
+import jaxcrack as jc
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "bench_relax.py"
@@ -72,7 +73,7 @@ MICRO = (
 
 
 def _pick_solvers():
-    solvers = [s for s in importlib.import_module("jaxcrack.relax").SOLVERS if s != "auto"]
+    solvers = [s for s in jc.SOLVERS if s != "auto"]
     picked = [s for s in ("lbfgs", "jaxopt-lbfgs") if s in solvers]
     return picked or solvers[:2]
 

@@ -14,8 +14,7 @@ from pathlib import Path
 import pytest
 
 import jaxcrack as jc
-from jaxcrack import cli
-from jaxcrack import io as jio
+from jaxcrack import checkpoints, cli, rundir
 
 SCRIPT = shutil.which("jaxcrack", path=os.path.dirname(sys.executable))
 BASE = [sys.executable, "-m", "jaxcrack.cli"] if SCRIPT is None else [SCRIPT]
@@ -155,7 +154,7 @@ def test_run_with_config_file_and_override(config_run):
     assert "snapshot after event 2" in proc.stdout and "snapshot after event 4" in proc.stdout
     assert "finished: 5 events" in proc.stdout and "analytic onset p_c" in proc.stdout
     assert "\r" not in proc.stderr  # no progress bar when stderr is not a terminal
-    m = jio.read_manifest(out)
+    m = rundir.read_manifest(out)
     assert m["options"]["max_events"] == 5 and m["options"]["stop_depth"] is None
     assert m["lattice"] == {"nx": 6, "ny": 6} and m["gamma"]["source"]["seed"] == 2
     assert m["versions"]["x64"] is True and m["status"] == "finished"
@@ -232,18 +231,18 @@ def test_sigterm_and_sigint_stop_at_an_event_boundary_with_a_checkpoint(tmp_path
         assert proc.returncode == 128 + sig, stderr.decode()
         assert f"interrupted by {signal.Signals(sig).name}" in stderr.decode()
         assert "jaxcrack resume" in stderr.decode()
-        m = jio.read_manifest(out)
+        m = rundir.read_manifest(out)
         assert m["status"] == "interrupted"
         n_csv = (out / "events.csv").read_bytes().count(b"\n") - 1
         assert m["n_events"] == n_csv < 40  # the checkpoint holds every event logged
-        assert jio.list_checkpoints(out)[-1][0] == n_csv
+        assert checkpoints.list_checkpoints(out)[-1][0] == n_csv
         assert jc.load_run(out).stop_reason == "interrupted"
     proc = subprocess.run([*BASE, "resume", str(out)], env=env, capture_output=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     res = jc.load_run(out)  # (bitwise equality with an uninterrupted run: test_resume.py)
     assert res.n_events == 40 and res.stop_reason == "max_events"
     assert (out / "events.csv").read_bytes().count(b"\n") == 41
-    assert [s["from_event"] for s in jio.read_manifest(out)["sessions"]][0] == 0
+    assert [s["from_event"] for s in rundir.read_manifest(out)["sessions"]][0] == 0
 
 
 # ------------------------------------------------------------------ failure and demo
@@ -256,7 +255,7 @@ def test_failed_run_exits_1_naming_the_event(tmp_path, capsys):
     assert code == 1
     err = capsys.readouterr().err
     assert "run failed at event 0" in err and "did not converge" in err
-    assert jio.read_manifest(out)["status"] == "failed"
+    assert rundir.read_manifest(out)["status"] == "failed"
 
 
 def test_demo(tmp_path, tmp_path_factory, capsys):
@@ -269,7 +268,7 @@ def test_demo(tmp_path, tmp_path_factory, capsys):
         png_ok(out / "figures" / f"{name}.png")
         assert (out / "figures" / f"{name}.pdf").read_bytes()[:4] == b"%PDF"
     assert jc.load_run(out).n_events == 4
-    assert jio.read_manifest(out)["label"] == "demo"
+    assert rundir.read_manifest(out)["label"] == "demo"
     # running the demo again replaces its own directory, never another run's
     assert cli.main([*args, "--formats", "png", "-q"]) == 0
     other = tmp_path / "other"

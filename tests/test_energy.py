@@ -1,13 +1,11 @@
-import importlib
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import jaxcrack as jc
-from jaxcrack import analytic
-from jaxcrack.energy import smoothed_g, strain_invariants
+from jaxcrack import analytic, mechanics
+from jaxcrack.mechanics import smoothed_g, strain_invariants
 
 
 def _field(lat, seed, scale=3e-3):
@@ -174,8 +172,6 @@ def test_dgrad_dK_by_autodiff():
 
 # --- the custom-JVP energy against plain autodiff of the cell gather (issue 4) -----------------
 
-_energy_mod = importlib.import_module("jaxcrack.energy")
-
 
 def _case(nx, ny, seed, nu=2.0, frac=0.2):
     lat = jc.TriangularLattice(nx, ny)
@@ -210,7 +206,7 @@ def test_corner_invariants_match_shape_gradients(nx, ny):
     lat = jc.TriangularLattice(nx, ny)
     u = _field(lat, 11)
     tr0, dev0 = strain_invariants(lat, u)
-    tr1, dev1 = _energy_mod._corner_invariants(*_energy_mod._corners(lat, u))
+    tr1, dev1 = mechanics._corner_invariants(*mechanics._corners(lat, u))
     assert np.allclose(tr1, tr0, rtol=0, atol=1e-15 * float(jnp.max(jnp.abs(tr0))))
     assert np.allclose(dev1, dev0, rtol=0, atol=1e-14 * float(jnp.max(dev0)))
 
@@ -220,7 +216,7 @@ def test_corner_invariants_match_shape_gradients(nx, ny):
 def test_value_and_grad_equal_plain_autodiff(nx, ny, nu):
     lat, prm, p, u, phi = _case(nx, ny, 1, nu)
     new = jax.jit(jax.value_and_grad(lambda u: jc.mechanical_energy(lat, u, phi, p, prm)))
-    ref = jax.value_and_grad(lambda u: _energy_mod._mechanical_energy_autodiff(lat, u, phi, p, prm))
+    ref = jax.value_and_grad(lambda u: mechanics.mechanical_energy_autodiff(lat, u, phi, p, prm))
     (v1, g1), (v0, g0) = new(u), ref(u)
     assert abs(float(v1 - v0)) <= 1e-13 * abs(float(v0))
     assert _rel(g1, g0) <= 1e-13
@@ -239,7 +235,7 @@ def test_value_and_grad_equal_plain_autodiff(nx, ny, nu):
 def test_hvp_and_hessian_equal_plain_autodiff(nu):
     lat, prm, p, u, phi = _case(4, 4, 2, nu)
     fnew = lambda u: jc.mechanical_energy(lat, u, phi, p, prm)  # noqa: E731
-    fold = lambda u: _energy_mod._mechanical_energy_autodiff(lat, u, phi, p, prm)  # noqa: E731
+    fold = lambda u: mechanics.mechanical_energy_autodiff(lat, u, phi, p, prm)  # noqa: E731
     v = _field(lat, 3, 1.0)
     h1 = jax.jit(lambda u, v: jax.jvp(jax.grad(fnew), (u,), (v,))[1])(u, v)
     h0 = jax.jvp(jax.grad(fold), (u,), (v,))[1]
@@ -263,7 +259,7 @@ def test_derivatives_in_phi_p_K_G_equal_plain_autodiff():
 
         return f
 
-    fnew, fold = make(jc.mechanical_energy), make(_energy_mod._mechanical_energy_autodiff)
+    fnew, fold = make(jc.mechanical_energy), make(mechanics.mechanical_energy_autodiff)
     args = (u, phi, p, 1e4, 1e3)
     g1 = jax.grad(fnew, argnums=(0, 1, 2, 3, 4))(*args)
     g0 = jax.grad(fold, argnums=(0, 1, 2, 3, 4))(*args)
@@ -295,7 +291,7 @@ def test_custom_energy_vmaps_and_jits():
     v = jax.vmap(f)(us, Ks)
     ref = jnp.stack(
         [
-            _energy_mod._mechanical_energy_autodiff(lat, u, phi, p, jc.Params(K, 1e3, 1e-3))
+            mechanics.mechanical_energy_autodiff(lat, u, phi, p, jc.Params(K, 1e3, 1e-3))
             for u, K in zip(us, Ks, strict=True)
         ]
     )

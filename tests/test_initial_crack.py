@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import jaxcrack as jc
-from jaxcrack.invasion import initial_crack
+from jaxcrack import initial_crack
 
 LAT = jc.TriangularLattice(6, 8)
 

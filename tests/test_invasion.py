@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import jaxcrack as jc
-from jaxcrack import invasion
+from jaxcrack import step
 
 
 def plain_invasion_percolation(lat, gamma, n_events):
@@ -146,13 +146,13 @@ def test_no_retrace_when_cells_flip():
     lat = jc.TriangularLattice(5, 5)
     prm = jc.Params(1e4, 1e3, 1e-3)
     jc.simulate(lat, jc.random_gamma(0, lat, 1e-3), prm, max_events=6, progress=False)
-    cfg = invasion._Config("auto", jc.relax.__kwdefaults__["gtol"], None)
-    step = invasion._compiled_advance(lat, cfg, False, 1)  # one device, no shards
-    assert step._cache_size() == 1
+    opts = jc.RelaxOptions("auto", jc.relax.__kwdefaults__["gtol"], None)
+    stepped = step.compiled_advance(lat, opts, False, 1)  # one device, no shards
+    assert stepped._cache_size() == 1
     jc.simulate(
         lat, jc.random_gamma(1, lat, 1e-3), jc.Params(2e4, 1e3, 1e-3), max_events=6, progress=False
     )
-    assert step._cache_size() == 1
+    assert stepped._cache_size() == 1
 
 
 def test_nonconvergence_is_recorded_warned_and_can_stop():
@@ -177,21 +177,21 @@ def test_nonconvergence_is_recorded_warned_and_can_stop():
 def test_nonfinite_relaxation_stops_with_error(monkeypatch):
     lat = jc.TriangularLattice(5, 5)
     prm = jc.Params(1e4, 1e3, 1e-3)
-    real = invasion._relax_u
+    real = step.relax_state
 
     def poisoned(lattice, cfg, u, phi, p, params):
         u, info = real(lattice, cfg, u, phi, p, params)
         return jnp.where(jnp.sum(phi) > 1.5, jnp.nan, u), info
 
-    monkeypatch.setattr(invasion, "_relax_u", poisoned)
-    invasion._compiled_advance.cache_clear()
+    monkeypatch.setattr(step, "relax_state", poisoned)
+    step.compiled_advance.cache_clear()
     try:
         with pytest.raises(FloatingPointError, match="event 1"):
             jc.simulate(
                 lat, jc.random_gamma(0, lat, 1e-3), prm, max_events=5, gtol=1.01e-9, progress=False
             )
     finally:
-        invasion._compiled_advance.cache_clear()
+        step.compiled_advance.cache_clear()
 
 
 def test_soft_layer_below_hardness_condition_is_refused():

@@ -1,5 +1,6 @@
-"""Run directories (jaxcrack.io): load_run round trips, files readable with NumPy and the
-standard library, in-process interrupt and resume, corrupted checkpoints, refusals."""
+"""Run directories (jaxcrack.rundir, jaxcrack.runloop): load_run round trips, files readable
+with NumPy and the standard library, in-process interrupt and resume, corrupted checkpoints,
+refusals."""
 
 import csv
 import hashlib
@@ -10,7 +11,7 @@ import numpy as np
 import pytest
 
 import jaxcrack as jc
-from jaxcrack import io as jio
+from jaxcrack import checkpoints, files, rundir, runloop
 
 OPTS = dict(max_events=8, snapshot_every=3)
 
@@ -49,7 +50,7 @@ def assert_same_result(a, b):
 
 def run_dir(path, case, **kw):
     lat, prm, gamma, _ = case
-    return jio.simulate_to_dir(path, lat, gamma, prm, gamma_source={"seed": 4}, **OPTS, **kw)
+    return runloop.simulate_to_dir(path, lat, gamma, prm, gamma_source={"seed": 4}, **OPTS, **kw)
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +68,7 @@ def test_simulate_to_dir_and_load_run_equal_simulate(case, finished):
     loaded = jc.load_run(path)
     assert_same_result(loaded, ref)
     assert loaded.versions["x64"] is True and loaded.versions["jax"] == ref.versions["jax"]
-    assert [c[0] for c in jio.list_checkpoints(path)] == [6, 8]  # the newest two are kept
+    assert [c[0] for c in checkpoints.list_checkpoints(path)] == [6, 8]  # the newest two are kept
 
 
 def test_files_are_readable_without_jaxcrack(case, finished):
@@ -122,7 +123,7 @@ def test_interrupt_then_resume_in_process(case, tmp_path):
         calls["n"] += 1
         return calls["n"] > 5  # five steps, then stop at the event boundary
 
-    cb = jio.Callbacks(on_event=lambda ev, runner: seen.append(ev.index))
+    cb = runloop.Callbacks(on_event=lambda ev, runner: seen.append(ev.index))
     out = run_dir(path, case, checkpoint_every=100, should_stop=stop, callbacks=cb)
     assert out.status == "interrupted" and seen == [0, 1, 2, 3, 4]
     part = jc.load_run(path)
@@ -130,7 +131,7 @@ def test_interrupt_then_resume_in_process(case, tmp_path):
     assert np.array_equal(part.events.cell, case[3].events.cell[:5])
     assert json.loads((path / "run.json").read_text())["status"] == "interrupted"
     msgs = []
-    res = jio.resume_dir(path, callbacks=jio.Callbacks(on_message=msgs.append))
+    res = runloop.resume_dir(path, callbacks=runloop.Callbacks(on_message=msgs.append))
     assert res.status == "finished" and res.resumed_from == 5
     assert any("resuming from" in m for m in msgs)
     assert_same_result(res.result, case[3])
@@ -147,7 +148,7 @@ def _interrupted_with_two_checkpoints(case, path):
         return n["k"] > 5
 
     run_dir(path, case, checkpoint_every=2, should_stop=stop)
-    return [k for k, _ in jio.list_checkpoints(path)]
+    return [k for k, _ in checkpoints.list_checkpoints(path)]
 
 
 @pytest.mark.parametrize("damage", ["truncate", "bad_checksum"])
@@ -165,14 +166,14 @@ def test_corrupt_newest_checkpoint_is_detected_and_the_previous_used(case, tmp_p
         buf = io.BytesIO()
         np.savez(buf, **arrays)
         newest.write_bytes(buf.getvalue())
-    with pytest.raises(jio.CheckpointError, match="checksum|cannot be read"):
-        jio.read_checkpoint(newest)
-    info = jio.run_summary(path)
+    with pytest.raises(rundir.CheckpointError, match="checksum|cannot be read"):
+        checkpoints.read_checkpoint(newest)
+    info = rundir.run_summary(path)
     assert [(c["n_events"], c["valid"]) for c in info["checkpoints"]] == [(5, False), (4, True)]
     assert info["state"]["n_events"] == 4
     assert jc.load_run(path).n_events == 4
     msgs = []
-    res = jio.resume_dir(path, callbacks=jio.Callbacks(on_message=msgs.append))
+    res = runloop.resume_dir(path, callbacks=runloop.Callbacks(on_message=msgs.append))
     assert res.resumed_from == 4 and any("ckpt-000000005.npz" in m for m in msgs)
     assert (path / "checkpoints" / "ckpt-000000005.npz.corrupt").exists()
     assert_same_result(res.result, case[3])
@@ -183,18 +184,18 @@ def test_refusals(case, finished, tmp_path):
 
     lat, prm, gamma, _ = case
     src, _ = finished
-    with pytest.raises(jio.RunDirError, match="K: 10000.0 in the run directory, 20000.0 given"):
-        jio.resume_dir(src, expect={"K": 2e4})
-    with pytest.raises(jio.RunDirError, match="nx: 6 in the run directory, 8 given"):
-        jio.resume_dir(src, expect={"nx": 8})
+    with pytest.raises(rundir.RunDirError, match="K: 10000.0 in the run directory, 20000.0 given"):
+        runloop.resume_dir(src, expect={"K": 2e4})
+    with pytest.raises(rundir.RunDirError, match="nx: 6 in the run directory, 8 given"):
+        runloop.resume_dir(src, expect={"nx": 8})
     # the same directory with other parameters or another lattice: refused, named
-    with pytest.raises(jio.RunDirError, match="different parameters.*G: 1000.0"):
-        jio.simulate_to_dir(src, lat, gamma, jc.Params(1e4, 2e3, 1e-3), **OPTS)
+    with pytest.raises(rundir.RunDirError, match="different parameters.*G: 1000.0"):
+        runloop.simulate_to_dir(src, lat, gamma, jc.Params(1e4, 2e3, 1e-3), **OPTS)
     lat8 = jc.TriangularLattice(8, 6)
-    with pytest.raises(jio.RunDirError, match="nx: 6 in the run directory, 8 given"):
-        jio.simulate_to_dir(src, lat8, jc.random_gamma(0, lat8, 1e-3), prm, **OPTS)
-    with pytest.raises(jio.RunDirError, match="already holds this run"):
-        jio.simulate_to_dir(src, lat, gamma, prm, gamma_source={"seed": 4}, **OPTS)
+    with pytest.raises(rundir.RunDirError, match="nx: 6 in the run directory, 8 given"):
+        runloop.simulate_to_dir(src, lat8, jc.random_gamma(0, lat8, 1e-3), prm, **OPTS)
+    with pytest.raises(rundir.RunDirError, match="already holds this run"):
+        runloop.simulate_to_dir(src, lat, gamma, prm, gamma_source={"seed": 4}, **OPTS)
 
     def copy(name, edit):
         dst = tmp_path / name
@@ -206,19 +207,19 @@ def test_refusals(case, finished, tmp_path):
         return dst
 
     edited = copy("edited", lambda m, d: m["params"].update(K=2e4))
-    with pytest.raises(jio.RunDirError, match="fingerprint"):
-        jio.resume_dir(edited)
+    with pytest.raises(rundir.RunDirError, match="fingerprint"):
+        runloop.resume_dir(edited)
     major = copy("major", lambda m, d: m["versions"].update(jaxcrack="7.0.0"))
-    with pytest.raises(jio.RunDirError, match="jaxcrack 7.0.0.*different major version"):
-        jio.resume_dir(major)
+    with pytest.raises(rundir.RunDirError, match="jaxcrack 7.0.0.*different major version"):
+        runloop.resume_dir(major)
     regamma = copy("gamma", lambda m, d: np.save(d / "gamma.npy", np.asarray(gamma) * 1.0001))
-    with pytest.raises(jio.RunDirError, match="gamma.npy does not match"):
-        jio.resume_dir(regamma)
-    with pytest.raises(jio.RunDirError, match="not a jaxcrack run directory"):
-        jio.resume_dir(tmp_path)
+    with pytest.raises(rundir.RunDirError, match="gamma.npy does not match"):
+        runloop.resume_dir(regamma)
+    with pytest.raises(rundir.RunDirError, match="not a jaxcrack run directory"):
+        runloop.resume_dir(tmp_path)
     busy = copy("busy", lambda m, d: None)
-    with jio._DirLock(busy), pytest.raises(jio.RunDirError, match="in use by another jaxcrack"):
-        jio.resume_dir(busy)  # a second process on the same directory is refused
+    with files.DirLock(busy), pytest.raises(rundir.RunDirError, match="in use by another jaxcrack"):
+        runloop.resume_dir(busy)  # a second process on the same directory is refused
     with pytest.raises(ValueError, match="checkpoint_every"):
         run_dir(tmp_path / "x", case, checkpoint_every=0)
     with pytest.raises(ValueError, match="keep_checkpoints"):
@@ -229,7 +230,7 @@ def test_refusals(case, finished, tmp_path):
 def test_failed_run_keeps_the_last_good_state(case, tmp_path):
     lat, prm, gamma, _ = case
     path = tmp_path / "fail"
-    out = jio.simulate_to_dir(
+    out = runloop.simulate_to_dir(
         path, lat, gamma, prm, max_events=2, maxiter=5, on_nonconvergence="raise"
     )
     assert out.status == "failed" and out.failed_event == 0
@@ -244,10 +245,10 @@ def test_save_run_round_trip(case, tmp_path):
     ref = case[3]  # any SimulationResult, e.g. one lane of simulate_batch
     jc.save_run(ref, tmp_path / "saved")
     assert_same_result(jc.load_run(tmp_path / "saved"), ref)
-    assert jio.read_manifest(tmp_path / "saved")["status"] == "finished"
-    with pytest.raises(jio.RunDirError, match="save_run"):
-        jio.resume_dir(tmp_path / "saved")
-    with pytest.raises(jio.RunDirError, match="already holds"):
+    assert rundir.read_manifest(tmp_path / "saved")["status"] == "finished"
+    with pytest.raises(rundir.RunDirError, match="save_run"):
+        runloop.resume_dir(tmp_path / "saved")
+    with pytest.raises(rundir.RunDirError, match="already holds"):
         jc.save_run(ref, tmp_path / "saved")
     jc.save_run(ref, tmp_path / "saved", overwrite=True)
 
@@ -259,9 +260,9 @@ def test_gamma_file_formats(tmp_path):
     np.savez(tmp_path / "g.npz", gamma=g)
     np.savetxt(tmp_path / "g.txt", g)
     for name in ("g.npy", "g.npz", "g.txt"):
-        assert np.array_equal(jio.load_gamma_file(tmp_path / name, lat), g)
+        assert np.array_equal(rundir.load_gamma_file(tmp_path / name, lat), g)
     np.save(tmp_path / "short.npy", g[:-1])
     with pytest.raises(ValueError, match="gamma must have shape"):
-        jio.load_gamma_file(tmp_path / "short.npy", lat)
+        rundir.load_gamma_file(tmp_path / "short.npy", lat)
     with pytest.raises(ValueError, match="gamma_file .* does not exist"):
-        jio.load_gamma_file(tmp_path / "nope.npy", lat)
+        rundir.load_gamma_file(tmp_path / "nope.npy", lat)

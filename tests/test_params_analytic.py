@@ -7,7 +7,7 @@ import pytest
 
 import jaxcrack as jc
 from jaxcrack import analytic
-from jaxcrack.energy import elastic_density
+from jaxcrack.mechanics import elastic_density
 
 
 @pytest.mark.parametrize(

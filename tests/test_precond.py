@@ -5,7 +5,7 @@ import pytest
 
 import jaxcrack as jc
 from jaxcrack import analytic, precond
-from jaxcrack.energy import free_to_full, mechanical_energy
+from jaxcrack.mechanics import free_to_full, mechanical_energy
 
 
 def _hvp(lat, prm, x0, phi, p):

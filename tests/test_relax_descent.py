@@ -5,17 +5,20 @@ also one past a barrier, higher than the start; on the shear-band scenario S3 th
 raise J~ on many iterations and wander. The search now also requires a sufficient decrease.
 """
 
-import importlib
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 import jaxcrack as jc
 from jaxcrack import analytic
-from jaxcrack.energy import free_to_full, full_to_free, mechanical_energy
+from jaxcrack.lbfgs import lbfgs_minimize
+from jaxcrack.linesearch import derivative_line_search, wolfe_line_search
+from jaxcrack.mechanics import free_to_full, full_to_free, mechanical_energy
+from jaxcrack.options import RelaxOptions
+from jaxcrack.solvers import preconditioner
 
-R = importlib.import_module("jaxcrack.relax")
+# The run default of the Armijo slack (RelaxOptions.armijo_ftol).
+FTOL = RelaxOptions().armijo_ftol
 
 
 def _f(x):
@@ -29,11 +32,11 @@ def test_old_search_accepts_a_maximum_new_search_does_not():
     g = jax.grad(_f)
     d = -g(x)
     dphi0 = jnp.vdot(g(x), d)
-    a_old, g_old, _, ok_old = R._line_search(g, x, d, dphi0, jnp.ones(()))
+    a_old, g_old, _, ok_old = derivative_line_search(g, x, d, dphi0, jnp.ones(()))
     # The unit step lands on the maximum: phi'(1) = 0 passes the curvature test.
     assert bool(ok_old) and float(a_old) == 1.0 and float(_f(x + a_old * d)) == 0.5
-    a, f, g_new, _, ok = R._line_search_armijo(
-        jax.value_and_grad(_f), g, x, d, dphi0, jnp.ones(()), _f(x)
+    a, f, g_new, _, ok = wolfe_line_search(
+        jax.value_and_grad(_f), g, x, d, dphi0, jnp.ones(()), _f(x), ftol=FTOL
     )
     assert bool(ok)
     assert abs(float(f) - float(_f(x + a * d))) < 1e-15 and float(f) < 0.0
@@ -43,10 +46,16 @@ def test_old_search_accepts_a_maximum_new_search_does_not():
 def test_lbfgs_with_values_finds_the_minimum_not_the_maximum():
     g = jax.grad(_f)
     ident = lambda q: q  # noqa: E731
-    x_old, info_old = R.lbfgs_minimize(g, jnp.zeros(1), 1e-12, 50, hinv=ident)
+    x_old, info_old = lbfgs_minimize(g, jnp.zeros(1), 1e-12, 50, hinv=ident)
     assert bool(info_old.converged) and abs(float(x_old[0]) - 1.0) < 1e-12  # the maximum
-    x, info = R.lbfgs_minimize(
-        g, jnp.zeros(1), 1e-12, 50, hinv=ident, value_and_grad_fn=jax.value_and_grad(_f)
+    x, info = lbfgs_minimize(
+        g,
+        jnp.zeros(1),
+        1e-12,
+        50,
+        hinv=ident,
+        value_and_grad_fn=jax.value_and_grad(_f),
+        armijo_ftol=FTOL,
     )
     assert bool(info.converged) and abs(float(x[0]) - 1.0 / 6.0) < 1e-10
 
@@ -62,17 +71,23 @@ def test_plbfgs_descends_monotonically_in_the_shear_band_regime():
     def fun(x):
         return mechanical_energy(lat, free_to_full(lat, x), phi, p, prm)
 
-    hinv = R._preconditioner(lat, p, prm)
+    hinv = preconditioner(lat, p, prm)
     run = jax.jit(
-        lambda k: R.lbfgs_minimize(
-            jax.grad(fun), x0, 1e-9, k, hinv=hinv, value_and_grad_fn=jax.value_and_grad(fun)
+        lambda k: lbfgs_minimize(
+            jax.grad(fun),
+            x0,
+            1e-9,
+            k,
+            hinv=hinv,
+            value_and_grad_fn=jax.value_and_grad(fun),
+            armijo_ftol=FTOL,
         )
     )
     E = [float(fun(x0))]
     for k in range(1, 31):
         x, info = run(k)
         E.append(float(fun(x)))
-    slack = R._ARMIJO_FTOL * (1 + abs(E[0]))
+    slack = FTOL * (1 + abs(E[0]))
     assert np.all(np.diff(E) <= slack), np.diff(E).max()
     u, info = jc.relax(lat, free_to_full(lat, x0), phi, p, prm, solver="plbfgs")
     assert bool(info.converged)

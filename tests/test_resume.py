@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import jaxcrack as jc
-from jaxcrack import io as jio
+from jaxcrack import checkpoints, rundir
 
 # Plain L-BFGS: its compiled step has no host callback, so the persistent cache can hold it
 # (the default "auto" solver calls SciPy from the step and compiles afresh in every process).
@@ -109,8 +109,8 @@ def test_sigkill_at_random_moments_then_resume_gives_the_same_run(reference, tmp
             # the torn temporary file is there, the renamed checkpoints are intact
             tmp = list((path / "checkpoints").glob(".ckpt-*.tmp-*"))
             assert tmp, list((path / "checkpoints").iterdir())
-            for _, f in jio.list_checkpoints(path):
-                jio.read_checkpoint(f)
+            for _, f in checkpoints.list_checkpoints(path):
+                checkpoints.read_checkpoint(f)
     assert killed >= 3  # the injected kills always land; random ones may come too late
     proc = subprocess.run(
         jaxcrack("resume", str(path)), env=env, capture_output=True, text=True, timeout=600
@@ -134,5 +134,5 @@ def test_sigkill_at_random_moments_then_resume_gives_the_same_run(reference, tmp
         assert s.u.tobytes() == t.u.tobytes() and np.array_equal(s.phi, t.phi)
     # the human-readable log was truncated and rewritten: byte-identical
     assert (reference / "events.csv").read_bytes() == (path / "events.csv").read_bytes()
-    m = jio.read_manifest(path)
+    m = rundir.read_manifest(path)
     assert m["status"] == "finished" and len(m["sessions"]) == len(plan) + 1

@@ -19,8 +19,8 @@ import pytest
 import jaxcrack as jc
 from jaxcrack import analytic
 from jaxcrack import sensitivity as S
-from jaxcrack.energy import full_to_free
-from jaxcrack.invasion import interface_masks, most_unstable
+from jaxcrack.flip_rule import interface_masks, most_unstable
+from jaxcrack.mechanics import full_to_free
 
 LAT = jc.TriangularLattice(6, 6)
 K0, G0, DG, P0 = 1e4, 1e3, 1e-3, 1.0

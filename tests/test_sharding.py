@@ -11,7 +11,7 @@ import jax
 import pytest
 
 import jaxcrack as jc
-from jaxcrack.invasion import seed_shards
+from jaxcrack.step import seed_shards
 
 _SCRIPT = textwrap.dedent(
     """
@@ -20,7 +20,8 @@ _SCRIPT = textwrap.dedent(
     jax.config.update("jax_enable_x64", True)
     import numpy as np
     import jaxcrack as jc
-    from jaxcrack.invasion import Runner, seed_shards
+    from jaxcrack.invasion import Runner
+    from jaxcrack.step import seed_shards
 
     lat = jc.TriangularLattice(6, 6)
     prm = jc.Params(1e4, 1e3, 1e-3)

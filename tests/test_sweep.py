@@ -20,8 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxcrack import cli
-from jaxcrack import io as jio
+from jaxcrack import cli, rundir
 from jaxcrack import sweep as sw
 
 SPEC = """\
@@ -210,7 +209,7 @@ def test_run_seeds_writes_one_directory_per_seed_equal_to_single_runs(tmp_path):
         a, b = ens / f"seed-{s}", single
         assert (a / "events.csv").read_bytes() == (b / "events.csv").read_bytes()
         assert (a / "gamma.npy").read_bytes() == (b / "gamma.npy").read_bytes()
-        ma, mb = jio.read_manifest(a), jio.read_manifest(b)
+        ma, mb = rundir.read_manifest(a), rundir.read_manifest(b)
         assert ma["fingerprint"] == mb["fingerprint"] and ma["status"] == "finished"
         assert ma["gamma"]["source"]["seed"] == s
     assert (ens / "seed-0/gamma.npy").read_bytes() != (ens / "seed-1/gamma.npy").read_bytes()
@@ -220,7 +219,7 @@ def test_run_seeds_writes_one_directory_per_seed_equal_to_single_runs(tmp_path):
     assert tree_state(ens) == before
     # ... extends the ensemble, and refuses other parameters
     assert cli.main(["run", *RUN, "--seeds", "0:3", "--out", str(ens)]) == 0
-    assert jio.read_manifest(ens / "seed-2")["status"] == "finished"
+    assert rundir.read_manifest(ens / "seed-2")["status"] == "finished"
     assert cli.main(["run", *RUN, "--K", "2e4", "--seeds", "0:2", "--out", str(ens)]) == 2
 
 
@@ -264,7 +263,7 @@ def killed_and_rerun(spec_file, tmp_path_factory):
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and _locked(out):
         time.sleep(0.2)
-    partial = [d for d in _unmarked_runs(out) if jio.read_manifest(d)["status"] != "finished"]
+    partial = [d for d in _unmarked_runs(out) if rundir.read_manifest(d)["status"] != "finished"]
     assert partial  # a run killed midway
     rerun = subprocess.run(cmd[:-1], env=env, capture_output=True, text=True, timeout=600)
     assert rerun.returncode == 0, rerun.stderr
@@ -314,7 +313,7 @@ def test_rerun_skips_complete_points_and_equals_a_clean_sweep(killed_and_rerun, 
     assert f"{len(kept)} skipped as already complete" in stdout
     # the runs killed midway were resumed (a second session in their run directories)
     for d in partial:
-        assert len(jio.read_manifest(d)["sessions"]) >= 2, d
+        assert len(rundir.read_manifest(d)["sessions"]) >= 2, d
     # every point is complete and equal to the clean sweep: same directories, same events
     # (events.csv byte for byte: nothing appended twice), same final states
     assert len(markers(out)) == len(markers(clean)) == 4
@@ -327,12 +326,12 @@ def test_rerun_skips_complete_points_and_equals_a_clean_sweep(killed_and_rerun, 
         for rd in pdir.glob("seed-*"):
             rc = other / rd.name
             assert (rd / "events.csv").read_bytes() == (rc / "events.csv").read_bytes(), rd
-            a = jio.latest_checkpoint(rd)[2]
-            b = jio.latest_checkpoint(rc)[2]
+            a = rundir.latest_checkpoint(rd)[2]
+            b = rundir.latest_checkpoint(rc)[2]
             for k in a:
                 if k not in ("run_id", "fingerprint", "wall_time_s", "checksum"):
                     assert np.array_equal(a[k], b[k]), (rd, k)
-            ma, mb = jio.read_manifest(rd), jio.read_manifest(rc)
+            ma, mb = rundir.read_manifest(rd), rundir.read_manifest(rc)
             for k in ("params", "options", "lattice", "fingerprint", "n_events", "stop_reason"):
                 assert ma[k] == mb[k], k
             assert ma["status"] == "finished"

@@ -9,7 +9,7 @@ is a fixed fraction of the thickness ``H``.
 
 Protocol (one lattice size ``nx x 2 nx``, so the periodic images of the crack are two depths
 apart): the initial crack is a one-cell-wide directed path down to half the thickness
-(:func:`jaxcrack.invasion.initial_crack`, ``L = H/2``). At a fixed pressure ``p`` the undeformed
+(:func:`jaxcrack.initial_crack`, ``L = H/2``). At a fixed pressure ``p`` the undeformed
 lattice is relaxed and the flip rule applied until no interface cell is unstable
 (``p_start = p_max = p``). The outcome is *divides* when a dry cell reaches 90 % of the depth,
 *arrested* when the crack stops inside the layer and *heals* when every crack cell re-wets. A
@@ -39,8 +39,10 @@ import common  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxcrack as jc  # noqa: E402
-from jaxcrack import analytic  # noqa: E402
-from jaxcrack.invasion import initial_crack  # noqa: E402
+from jaxcrack import (
+    analytic,  # noqa: E402
+    initial_crack,  # noqa: E402
+)
 
 NAME = "beyond_initial_crack"
 K = G = 1.0

@@ -326,10 +326,10 @@ def shear_band_cells(res) -> dict:
 def first_per_x0_mean(results):
     """``(X0, X1_mean)``: ``X_1`` averaged over runs at equal ``X_0``, each run contributing its
     first event reaching that ``X_0`` (the averaging of :func:`jaxcrack.plot.plot_delta_x`)."""
-    from jaxcrack.plot import _first_per_x0
+    from jaxcrack.plot import first_per_x0
 
     tables = [
-        _first_per_x0(np.asarray(r.observables.X_0), np.asarray(r.observables.X_1)) for r in results
+        first_per_x0(np.asarray(r.observables.X_0), np.asarray(r.observables.X_1)) for r in results
     ]
     keys = sorted(set().union(*tables))
     X0 = np.array(keys, dtype=np.float64)

@@ -65,8 +65,7 @@ def main(argv=None):
     )
     lat = res.lattice
     gamma = np.asarray(res.gamma)
-    gmin = float(gamma[lat.top_cells].min())
-    p_onset_lattice = float(analytic.onset_pressure(K, G, gamma_min=gmin))
+    p_onset_lattice = analytic.surface_onset_pressure(lat, gamma, K, G)
     p_onset_long = float(analytic.onset_pressure(K, G, DGAMMA))
     dp = float(res.params.dp)
 

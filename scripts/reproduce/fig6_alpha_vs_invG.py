@@ -90,8 +90,7 @@ def onset_rows(runs, K, G, dg):
         if not r.n_events:
             continue
         lat = r.lattice
-        gmin = float(np.asarray(r.gamma)[lat.top_cells].min())
-        pa = float(analytic.onset_pressure(K, G, gamma_min=gmin))
+        pa = analytic.surface_onset_pressure(lat, r.gamma, K, G)
         dp = float(r.params.dp)
         rows.append(
             {

@@ -3,27 +3,26 @@
 Implements S. Kitsunezaki, "Cracking condition of cohesionless porous materials in drying
 processes", Phys. Rev. E 87, 052805 (2013). float64 is required: call
 ``jax.config.update("jax_enable_x64", True)`` before using the package.
+
+The modules and their layers are described in docs/architecture.md; this file only re-exports
+the public names.
 """
 
-__version__ = "0.1.0"
-
 from . import analytic, observables, sensitivity
+from ._version import __version__
+from .contract import RelaxInfo
 from .disorder import random_gamma
-from .energy import energy, margins, mechanical_energy, strain, volumetric_strain
-from .invasion import (
-    STOP_REASONS,
-    Events,
-    NonConvergenceError,
-    SimulationResult,
-    Snapshot,
-    simulate,
-    simulate_batch,
-)
-from .io import load_run, save_run
+from .initial import initial_crack
+from .invasion import NonConvergenceError, Runner, simulate, simulate_batch
 from .lattice import TriangularLattice
+from .mechanics import energy, margins, mechanical_energy, strain, volumetric_strain
 from .observables import alpha_prime, c_of_L, delta_x, depth_moments
+from .options import DEFAULT_GTOL, SOLVERS, RelaxOptions, RunOptions
 from .params import Params
-from .relax import SOLVERS, RelaxInfo, relax
+from .relaxation import relax
+from .results import Events, SimulationResult, Snapshot
+from .rundir import load_run, save_run
+from .schema import STOP_REASONS
 
 __all__ = [
     "__version__",
@@ -40,9 +39,14 @@ __all__ = [
     "margins",
     "relax",
     "RelaxInfo",
+    "RelaxOptions",
+    "RunOptions",
     "SOLVERS",
+    "DEFAULT_GTOL",
     "simulate",
     "simulate_batch",
+    "Runner",
+    "initial_crack",
     "SimulationResult",
     "Events",
     "Snapshot",

@@ -21,6 +21,9 @@ __all__ = [
     "hardness_threshold",
     "air_invades",
     "onset_pressure",
+    "onset_index",
+    "surface_gamma_min",
+    "surface_onset_pressure",
     "g_nu",
     "gamma_parameter",
     "poisson_ratio",
@@ -106,6 +109,21 @@ def onset_pressure(K, G, dgamma=None, nu=2.0, *, gamma_min=None, iterations=60):
     return jnp.where(ok, p, jnp.nan)
 
 
+def surface_gamma_min(lattice: TriangularLattice, gamma) -> float:
+    """The smallest drying resistance of the top-surface cells: ``gamma`` ``(M,)``, or
+    ``(B, M)`` for all lanes together (concrete values; float)."""
+    g = np.asarray(gamma, dtype=np.float64)
+    return float(np.min(g[..., lattice.top_cells]))
+
+
+def surface_onset_pressure(lattice: TriangularLattice, gamma, K, G, nu=2.0) -> float:
+    """The onset pressure of eq. (air invasion condition) for a lattice's own disorder: the
+    smallest ``p`` at which the weakest top-surface cell of ``gamma`` (``(M,)`` or ``(B, M)``)
+    is unstable in the all-wet uniaxial state (float; ``nan`` where air never invades)."""
+    gmin = surface_gamma_min(lattice, gamma)
+    return float(onset_pressure(float(K), float(G), nu=nu, gamma_min=gmin))
+
+
 def g_nu(x, nu=2.0):
     """``g_nu(x) = (2/(nu+1))^(1+1/nu) (nu/2) (1 - (1+x)^(-1/nu))``, below eq. (Gamma)."""
     return (2.0 / (nu + 1.0)) ** (1.0 + 1.0 / nu) * (nu / 2.0) * (1.0 - (1.0 + x) ** (-1.0 / nu))
@@ -142,7 +160,7 @@ def uniaxial_displacement(lattice: TriangularLattice, p, K, G, nu=2.0):
     return jnp.stack([ux, jnp.zeros_like(ux)], axis=-1)
 
 
-def _np_onset_index(K, G, dp, gamma_min, nu):
+def onset_index(K, G, dp, gamma_min, nu=2.0):
     """Grid index ``n`` of the first ``p_n = n dp`` with ``p_n (1 + U_a(p_n)) >= gamma_min``,
     evaluated in float64 NumPy on concrete values (used to start runs)."""
     p = float(onset_pressure(K, G, nu=nu, gamma_min=gamma_min))

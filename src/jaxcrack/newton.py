@@ -27,6 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from .linesearch import derivative_line_search
+
 __all__ = ["trust_region_newton", "projected_newton", "element_hessians", "sparse_solve"]
 
 
@@ -245,8 +247,9 @@ def projected_newton(grad_fn, hess_blocks, lattice, x0, gtol, maxiter, *, ridge=
     Each iteration assembles the element Hessians of ``f~_e`` projected onto their positive
     semi-definite part (``hess_blocks(x) -> (M, 6, 6)``), solves the sparse SPD system exactly on
     the host, and searches along the Newton direction with the curvature test of
-    :func:`jaxcrack.relax._line_search`; a step is taken only if ``J~`` decreases along it
-    (measured from gradients by Simpson's rule). If no step is taken the iteration stops.
+    :func:`jaxcrack.linesearch.derivative_line_search`; a step is taken only if ``J~``
+    decreases along it (measured from gradients by Simpson's rule). If no step is taken the
+    iteration stops.
     Where the energy is convex the projection changes nothing and convergence is quadratic;
     where it is not (shear bands), the direction is still
     a descent direction. The relative ``ridge`` regularises the zero-stiffness directions of
@@ -255,8 +258,6 @@ def projected_newton(grad_fn, hess_blocks, lattice, x0, gtol, maxiter, *, ridge=
     Returns ``(x, iterations, gradient evaluations, max|g|)``; each iteration also costs one
     sparse factorisation.
     """
-    from .relax import _line_search
-
     if g0 is None:
         g0 = grad_fn(x0)
     init = _PN(x0, g0, jnp.array(0), jnp.array(1), jnp.array(False))
@@ -272,7 +273,7 @@ def projected_newton(grad_fn, hess_blocks, lattice, x0, gtol, maxiter, *, ridge=
         bad = ~(dphi0 < 0)
         d = jnp.where(bad, -c.g, d)
         dphi0 = jnp.where(bad, -jnp.vdot(c.g, c.g), dphi0)
-        a, g_new, nev, ok = _line_search(grad_fn, c.x, d, dphi0, jnp.ones((), c.x.dtype))
+        a, g_new, nev, ok = derivative_line_search(grad_fn, c.x, d, dphi0, jnp.ones((), c.x.dtype))
         # The curvature test alone also accepts a stationary point past a barrier (a maximum
         # along the line), which long Newton steps can reach where J~ is not convex. Require a
         # decrease of J~, measured from gradients (Simpson's rule on phi'), as in newton-tr.

@@ -41,13 +41,16 @@ __all__ = [
     "save_run_figures",
     "onset_reduced_pressure",
     "save_figure",
+    "new_axes",
+    "first_per_x0",
 ]
 
 # Above this many cells the filled triangles are rasterised in vector output (PDF size).
 _RASTER_CELLS = 5000
 
 
-def _new_axes(figsize):
+def new_axes(figsize):
+    """A new :class:`~matplotlib.figure.Figure` (constrained layout, no pyplot) and its axes."""
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=figsize, layout="constrained")
@@ -176,7 +179,7 @@ def plot_snapshot(
 
     if ax is None:
         aspect = (lattice.H + 1.0) / (lattice.ny + 0.5)
-        fig, ax = _new_axes((6.4, max(2.5, 5.4 * aspect) + 0.4))
+        fig, ax = new_axes((6.4, max(2.5, 5.4 * aspect) + 0.4))
     else:
         fig = ax.figure
     if edges is None:
@@ -245,8 +248,7 @@ def onset_reduced_pressure(result) -> float:
     from . import analytic
 
     prm = result.params
-    gmin = float(np.min(np.asarray(result.gamma)[result.lattice.top_cells]))
-    pc = float(analytic.onset_pressure(float(prm.K), float(prm.G), nu=prm.nu, gamma_min=gmin))
+    pc = analytic.surface_onset_pressure(result.lattice, result.gamma, prm.K, prm.G, prm.nu)
     return float(_reduced_pressure(pc, prm.dgamma))
 
 
@@ -266,7 +268,7 @@ def plot_drying_curves(result, ax=None, *, mark_onset: bool = True):
       The matplotlib figure drawn into.
     """
     if ax is None:
-        fig, ax = _new_axes((6.0, 4.2))
+        fig, ax = new_axes((6.0, 4.2))
     else:
         fig = ax.figure
     params = result.params
@@ -299,7 +301,7 @@ def plot_drying_curves(result, ax=None, *, mark_onset: bool = True):
     return fig
 
 
-def _first_per_x0(X0, X1):
+def first_per_x0(X0, X1):
     """``{X_0: X_1}`` at the first event reaching each value of ``X_0`` (rounded)."""
     out = {}
     for a, b in zip(np.round(X0, 10), X1, strict=True):
@@ -334,12 +336,12 @@ def plot_delta_x(results_or_result, ax=None, x0_max: float = 1.0):
     if not results:
         raise ValueError("plot_delta_x needs at least one result")
     if ax is None:
-        fig, ax = _new_axes((5.6, 4.4))
+        fig, ax = new_axes((5.6, 4.4))
     else:
         fig = ax.figure
 
     tables = [
-        _first_per_x0(np.asarray(r.observables.X_0), np.asarray(r.observables.X_1)) for r in results
+        first_per_x0(np.asarray(r.observables.X_0), np.asarray(r.observables.X_1)) for r in results
     ]
     if len(results) > 1:
         for t in tables:

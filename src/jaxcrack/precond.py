@@ -26,8 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from .energy import elastic_density
 from .lattice import TriangularLattice
+from .mechanics import elastic_density
 
 __all__ = [
     "BlockFactor",
@@ -85,7 +85,7 @@ def uniform_gradient_hessian(lattice: TriangularLattice, p, params):
 
 def cell_gradient_hessians(lattice: TriangularLattice, u, params):
     """Per-cell ``H_D`` at displacements ``u (N, 2)``: ``(M, 2, 2, 2, 2)``, PSD-projected."""
-    from .energy import displacement_gradient
+    from .mechanics import displacement_gradient
 
     D = displacement_gradient(lattice, u)
     H = jax.vmap(lambda d: gradient_hessian(d, params.K, params.G, params.nu, params.b))(D)

@@ -44,7 +44,6 @@ Everything here is a pure function: it jits, and it vmaps over batches of ``(K, 
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from typing import NamedTuple
 
@@ -52,25 +51,37 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jax.custom_derivatives import SymbolicZero
 
-from . import analytic, precond
-from ._checks import is_concrete, require_x64
-from .energy import (
-    energy,
-    free_to_full,
-    full_to_free,
-    mechanical_energy,
-    smoothed_g,
-    volumetric_strain,
+from . import analytic
+from ._checks import require_x64
+from .flip_rule import interface_masks, most_unstable
+from .implicit import (
+    N_STATIC,
+    NotDifferentiableError,
+    all_symbolic_zero,
+    as_f64,
+    call_primal,
+    dgrad,
+    free_trace,
+    hessian_solve,
+    implicit_displacements,
+    implicit_state,
+    instantiate,
+    params64,
+    reject_phi,
+    state_tangent,
+    stop_gradient64,
+    supported_dofs,
+    tangent_options,
 )
-from .invasion import interface_masks, most_unstable
 from .lattice import TriangularLattice
+from .mechanics import energy, free_to_full, full_to_free, volumetric_strain
+from .options import RelaxOptions
 from .params import Params
-from .relax import check_solver_options, relax_free
+from .relaxation import relax_free
 
 __all__ = [
-    "DEFAULT_GTOL",
+    "SENSITIVITY_GTOL",
     "NotDifferentiableError",
     "NextEvent",
     "relaxed_state",
@@ -83,22 +94,11 @@ __all__ = [
     "supported_dofs",
 ]
 
-#: Default force tolerance of the relaxations here: tighter than :data:`jaxcrack.relax.DEFAULT_GTOL`
+#: Default force tolerance of the relaxations here: tighter than the run default
+#: :data:`jaxcrack.options.DEFAULT_GTOL`
 #: because an implicit derivative is only as good as the equilibrium it linearises.
-DEFAULT_GTOL = 1e-11
+SENSITIVITY_GTOL = 1e-11
 
-
-class NotDifferentiableError(TypeError):
-    """A derivative was requested of a discrete choice (a flip, a cell index, ``phi``)."""
-
-
-_PHI_MESSAGE = (
-    "phi is a discrete 0/1 mask: jaxcrack.sensitivity does not differentiate with respect to it. "
-    "The relaxed state and the event pressures are differentiable in K, G, p and gamma at fixed "
-    "phi only. (The first-order energy change of flipping cell m is -dV * s_m, with s_m from "
-    "jaxcrack.margins.) If phi was computed from differentiated inputs, wrap it in "
-    "jax.lax.stop_gradient to hold the flip sequence fixed."
-)
 
 _FLIP_MESSAGE = (
     "flip_cell: the choice of the flipped cell (the argmax of |s_m| over unstable interface "
@@ -110,303 +110,23 @@ _FLIP_MESSAGE = (
 )
 
 
-# --------------------------------------------------------------------------------------------
-# Options and helpers
-# --------------------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class _ROpts:
-    """Static relaxation options (hashable: jit statics and ``nondiff_argnums``)."""
-
-    solver: str = "auto"
-    gtol: float = DEFAULT_GTOL
-    maxiter: int | None = None
-
-
-@dataclasses.dataclass(frozen=True)
-class _LOpts:
-    """Static options of the tangent (Hessian) solves. (``ridge`` and the mask switch are traced
-    arguments, ``reg``, so that changing them does not recompile.)"""
-
-    cg_rtol: float = 1e-12
-    cg_maxiter: int | None = None
-
-
-def _make_ropts(solver, gtol, maxiter) -> _ROpts:
+def _relax_options(solver, gtol, maxiter) -> RelaxOptions:
     require_x64()
-    check_solver_options(solver, gtol, maxiter)
-    return _ROpts(solver, float(gtol), maxiter)
-
-
-def _make_lopts(ridge, mask_unsupported, cg_rtol, cg_maxiter):
-    """``(static options, reg)`` with ``reg = [ridge, mask_unsupported]`` a float64 array."""
-    require_x64()
-    if not (isinstance(ridge, (int, float)) and ridge >= 0):
-        raise ValueError(f"ridge must be a float >= 0, got {ridge!r}")
-    if not (isinstance(cg_rtol, (int, float)) and 0 < cg_rtol < 1):
-        raise ValueError(f"cg_rtol must be a float in (0, 1), got {cg_rtol!r}")
-    if cg_maxiter is not None and (
-        isinstance(cg_maxiter, bool) or not isinstance(cg_maxiter, int) or cg_maxiter < 1
-    ):
-        raise ValueError(f"cg_maxiter must be an integer >= 1, got {cg_maxiter!r}")
-    reg = jnp.array([float(ridge), float(bool(mask_unsupported))], dtype=jnp.float64)
-    return _LOpts(float(cg_rtol), cg_maxiter), reg
-
-
-def _params64(params: Params) -> Params:
-    """The same parameters with float64 array leaves (one jit cache entry for all values)."""
-    return jax.tree.map(lambda v: jnp.asarray(v, dtype=jnp.float64), params)
-
-
-def _sg64(tree):
-    """``stop_gradient`` and float64 arrays: the primal inputs of a compiled solver call.
-
-    The conversion comes after ``stop_gradient`` because the primal of a traced Python scalar
-    is a weakly typed literal, which would give a second jit cache entry.
-    """
-    return jax.tree.map(lambda v: jnp.asarray(lax.stop_gradient(v), dtype=jnp.float64), tree)
-
-
-# Number of static arguments after the lattice, per primal solver called via _call_primal.
-_N_STATIC: dict = {}
-
-
-def _call_primal(fn, lattice, *args):
-    """Call a jitted primal solver ``fn(lattice, *statics, *arrays)`` on stop-gradient inputs.
-
-    When the inputs are concrete (an eager ``jax.grad`` / ``jax.jacfwd``), the ahead-of-time
-    compiled executable is called directly, so one compilation serves every transformation;
-    a plain call inside ``jax.jacfwd`` would otherwise compile the solver again for the vmap
-    context even though none of its inputs is batched. Under an outer ``jit`` the inputs are
-    tracers and the call is inlined as usual.
-    """
-    n_static = _N_STATIC[fn]
-    statics, arrays = args[:n_static], args[n_static:]
-    if not is_concrete(arrays):
-        return fn(lattice, *statics, *arrays)
-    avals = tuple(
-        jax.ShapeDtypeStruct(jnp.shape(a), jnp.result_type(a)) for a in jax.tree.leaves(arrays)
-    )
-    return _compiled(fn, lattice, statics, jax.tree.structure(arrays), avals)(*arrays)
-
-
-@functools.lru_cache(maxsize=64)
-def _compiled(fn, lattice, statics, treedef, avals):
-    arrays = jax.tree.unflatten(treedef, avals)
-    return fn.lower(lattice, *statics, *arrays).compile()
-
-
-def _is_zero(t) -> bool:
-    return isinstance(t, SymbolicZero)
-
-
-def _all_zero(tree) -> bool:
-    return all(_is_zero(t) for t in jax.tree.leaves(tree, is_leaf=_is_zero))
-
-
-def _instantiate(tangent, primal):
-    """Replace symbolic zeros in a tangent pytree by zero arrays shaped like the primal."""
-    return jax.tree.map(
-        lambda t, x: jnp.zeros(jnp.shape(x), jnp.result_type(x)) if _is_zero(t) else t,
-        tangent,
-        primal,
-        is_leaf=_is_zero,
-    )
-
-
-def _reject_phi(tphi) -> None:
-    if not _all_zero(tphi):
-        raise NotDifferentiableError(_PHI_MESSAGE)
-
-
-def _f64(x):
-    return jnp.asarray(x, dtype=jnp.float64)
-
-
-def _free_energy(lattice, x, phi, p, params):
-    return mechanical_energy(lattice, free_to_full(lattice, x), phi, p, params)
-
-
-def _free_grad(lattice, x, phi, p, params):
-    return jax.grad(_free_energy, argnums=1)(lattice, x, phi, p, params)
-
-
-def _trace(lattice, x):
-    return volumetric_strain(lattice, free_to_full(lattice, x))
-
-
-def supported_dofs(lattice: TriangularLattice, u, params: Params):
-    """``(2 N_free,)`` float mask of the free degrees of freedom that carry stiffness.
-
-    A vertex is *unsupported* when every cell around it has ``g(tr U) = 0`` (``b tr U >= 1``, an
-    expanded cell with ``f~_e = 0``): ``J~`` does not depend on it to second order and the
-    Hessian has zero rows and columns there. Both components of such a vertex get 0, all others 1.
-    """
-    u = jnp.asarray(u)
-    if u.ndim == 1:
-        u = free_to_full(lattice, u)
-    tr = volumetric_strain(lattice, u)
-    stiff = (smoothed_g(tr, params.nu, params.b) > 0).astype(jnp.int32)
-    cells = jnp.asarray(lattice.cells).reshape(-1)
-    per_vertex = jnp.zeros(lattice.num_vertices, jnp.int32).at[cells].max(jnp.repeat(stiff, 3))
-    free = per_vertex[: lattice.num_free_vertices].astype(jnp.float64)
-    return jnp.repeat(free, 2)
-
-
-def _stiffness_scale(lattice, p, params):
-    """Largest eigenvalue of the per-cell gradient Hessian of the uniform state, times dV: the
-    unit of the relative ``ridge``."""
-    H = precond.uniform_gradient_hessian(lattice, p, params)[0, 0].reshape(4, 4)
-    return lattice.dV * jnp.max(jnp.linalg.eigvalsh(0.5 * (H + H.T)))
-
-
-def _pcg(matvec, b, minv, rtol, maxiter):
-    """Preconditioned conjugate gradients from ``x = 0`` (pure, jit/vmap-safe).
-
-    Stops when ``|r|_2 <= rtol |b|_2``. Returns NaN if it meets a direction of non-positive
-    curvature (the state is not a strict local minimum on the supported degrees of freedom, so
-    the implicit derivative does not exist) or if the residual is still above ``1e-6 |b|`` after
-    ``maxiter`` iterations.
-    """
-    bnorm = jnp.linalg.norm(b)
-    tol = rtol * bnorm
-    z = minv(b)
-    rz = jnp.vdot(b, z)
-
-    def cond(c):
-        x, r, d, rz, k, bad = c
-        return (jnp.linalg.norm(r) > tol) & (k < maxiter) & ~bad
-
-    def body(c):
-        x, r, d, rz, k, bad = c
-        Ad = matvec(d)
-        dAd = jnp.vdot(d, Ad)
-        bad = ~(dAd > 0)
-        alpha = rz / jnp.where(bad, 1.0, dAd)
-        x = x + alpha * d
-        r = r - alpha * Ad
-        z = minv(r)
-        rz_new = jnp.vdot(r, z)
-        d = z + (rz_new / jnp.where(rz > 0, rz, 1.0)) * d
-        return x, r, d, rz_new, k + 1, bad
-
-    x, r, _, _, _, bad = lax.while_loop(cond, body, (jnp.zeros_like(b), b, z, rz, 0, False))
-    failed = bad | (jnp.linalg.norm(r) > 1e-6 * bnorm)
-    return jnp.where(failed, jnp.nan, x)
-
-
-def _hessian_solve(lattice, lopts: _LOpts, reg, x, phi, p, params, rhs):
-    """Solve ``H dx = rhs`` matrix-free, ``H`` the free-vertex Hessian of ``J~`` at ``x``.
-
-    Written as ``lax.custom_linear_solve`` (symmetric), so it is linear in ``rhs`` and JAX can
-    transpose it for reverse mode. With ``reg[1] > 0`` the unsupported degrees of freedom
-    (:func:`supported_dofs`) are replaced by the identity, so the solve acts on the supported
-    ones only and returns 0 on the others.
-    """
-    n = x.shape[0]
-    mask = jnp.where(reg[1] > 0, supported_dofs(lattice, x, params), 1.0)
-    ridge = reg[0] * _stiffness_scale(lattice, p, params)
-    factor = precond.factorize(lattice, precond.uniform_gradient_hessian(lattice, p, params))
-
-    def grad_at(y):
-        return _free_grad(lattice, y, phi, p, params)
-
-    def matvec(v):
-        hv = jax.jvp(grad_at, (x,), (mask * v,))[1]
-        return mask * hv + (1.0 - mask) * v + ridge * v
-
-    def minv(r):
-        return mask * precond.apply_inverse(lattice, factor, mask * r) + (1.0 - mask) * r
-
-    maxiter = lopts.cg_maxiter if lopts.cg_maxiter is not None else max(200, 4 * n)
-
-    def solve(mv, b):
-        return _pcg(mv, b, minv, lopts.cg_rtol, maxiter)
-
-    return lax.custom_linear_solve(matvec, mask * rhs, solve, symmetric=True)
-
-
-def _dgrad(lattice, x, phi, p, params, tp, tparams):
-    """``d(dJ~/dx)/dtheta . dtheta`` at fixed ``x``: linear in ``(tp, tparams)``."""
-    return jax.jvp(
-        lambda p_, prm_: _free_grad(lattice, x, phi, p_, prm_), (p, params), (tp, tparams)
-    )[1]
-
-
-def _state_tangent(lattice, lopts, reg, x, phi, p, params, tp, tparams):
-    """``du* = -H^{-1} d(dJ~/du)/dtheta . dtheta`` for tangents ``tp`` (of p) and ``tparams``."""
-    rhs = _dgrad(lattice, x, phi, p, params, tp, tparams)
-    return -_hessian_solve(lattice, lopts, reg, x, phi, p, params, rhs)
-
-
-# Jitted on its own so that an eager jax.grad / jax.jacfwd compiles only this (small) linear
-# program and reuses the compiled relaxation for the primal.
-_state_tangent_jit = jax.jit(_state_tangent, static_argnums=(0, 1))
-
-
-# --------------------------------------------------------------------------------------------
-# Relaxed state with implicit derivatives
-# --------------------------------------------------------------------------------------------
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
-def _implicit(lattice, lopts, x, phi, p, params, reg):
-    return x
-
-
-def _implicit_jvp(lattice, lopts, primals, tangents):
-    x, phi, p, params, reg = primals
-    # The tangent of x (a relaxed point) is not used, and reg is not a model parameter.
-    _, tphi, tp, tparams, _ = tangents
-    _reject_phi(tphi)
-    if _is_zero(tp) and _all_zero(tparams):
-        return x, jnp.zeros_like(x)
-    tp = _instantiate(tp, p)
-    tparams = _instantiate(tparams, params)
-    return x, _state_tangent_jit(lattice, lopts, reg, x, phi, p, params, tp, tparams)
-
-
-_implicit.defjvp(_implicit_jvp, symbolic_zeros=True)
+    return RelaxOptions(solver, gtol, maxiter)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
 def _relax_jit(lattice, ropts, x0, phi, p, params):
-    return relax_free(lattice, x0, phi, p, params, ropts.solver, ropts.gtol, ropts.maxiter)
+    return relax_free(lattice, x0, phi, p, params, ropts)
 
 
 def _relax_sg(lattice, ropts, u0, phi, p, params):
     """Relax on stop-gradient inputs: the primal only, compiled once per lattice and options."""
-    args = _sg64((full_to_free(lattice, u0), phi, p, params))
-    return _call_primal(_relax_jit, lattice, ropts, *args)
+    args = stop_gradient64((full_to_free(lattice, u0), phi, p, params))
+    return call_primal(_relax_jit, lattice, ropts, *args)
 
 
-_N_STATIC[_relax_jit] = 1
-
-
-def implicit_displacements(
-    lattice: TriangularLattice,
-    u,
-    phi,
-    p,
-    params: Params,
-    *,
-    ridge: float = 0.0,
-    mask_unsupported: bool = True,
-    cg_rtol: float = 1e-12,
-    cg_maxiter: int | None = None,
-):
-    """Attach implicit-function derivatives to an already relaxed state ``u`` ``(N, 2)``.
-
-    Returns ``u`` unchanged (bottom row zero), but differentiating the result with respect to
-    ``p`` or ``params`` gives ``du*/dtheta`` of the equilibrium (see :func:`relaxed_state`).
-    ``u`` must be a minimum of ``J~`` at ``(phi, p, params)``; its own tangent is ignored. This
-    is the hook for making :func:`jaxcrack.relax` differentiable.
-    """
-    lopts, reg = _make_lopts(ridge, mask_unsupported, cg_rtol, cg_maxiter)
-    x = lax.stop_gradient(full_to_free(lattice, _f64(u)))
-    x = _implicit(lattice, lopts, x, _f64(phi), _f64(p), _params64(params), reg)
-    return free_to_full(lattice, x)
+N_STATIC[_relax_jit] = 1
 
 
 def relaxed_state(
@@ -417,7 +137,7 @@ def relaxed_state(
     params: Params,
     *,
     solver: str = "auto",
-    gtol: float = DEFAULT_GTOL,
+    gtol: float = SENSITIVITY_GTOL,
     maxiter: int | None = None,
     ridge: float = 0.0,
     mask_unsupported: bool = True,
@@ -447,11 +167,11 @@ def relaxed_state(
     Returns:
       ``u`` ``(N, 2)``, or ``(u, info)``.
     """
-    ropts = _make_ropts(solver, gtol, maxiter)
-    lopts, reg = _make_lopts(ridge, mask_unsupported, cg_rtol, cg_maxiter)
-    phi, p, params = _f64(phi), _f64(p), _params64(params)
-    x, info = _relax_sg(lattice, ropts, _f64(u0), phi, p, params)
-    u = free_to_full(lattice, _implicit(lattice, lopts, x, phi, p, params, reg))
+    ropts = _relax_options(solver, gtol, maxiter)
+    lopts, reg = tangent_options(ridge, mask_unsupported, cg_rtol, cg_maxiter)
+    phi, p, params = as_f64(phi), as_f64(p), params64(params)
+    x, info = _relax_sg(lattice, ropts, as_f64(u0), phi, p, params)
+    u = free_to_full(lattice, implicit_state(lattice, lopts, x, phi, p, params, reg))
     return (u, info) if return_info else u
 
 
@@ -468,8 +188,8 @@ def _envelope(lattice, u, phi, p, gamma, params):
 def _envelope_jvp(lattice, primals, tangents):
     u, phi, p, gamma, params = primals
     _, tphi, tp, tgamma, tparams = tangents  # u is a minimiser: its tangent drops out
-    _reject_phi(tphi)
-    tp, tgamma, tparams = _instantiate((tp, tgamma, tparams), (p, gamma, params))
+    reject_phi(tphi)
+    tp, tgamma, tparams = instantiate((tp, tgamma, tparams), (p, gamma, params))
     return jax.jvp(
         lambda p_, g_, prm_: energy(lattice, u, phi, p_, g_, prm_),
         (p, gamma, params),
@@ -489,7 +209,7 @@ def relaxed_energy(
     params: Params,
     *,
     solver: str = "auto",
-    gtol: float = DEFAULT_GTOL,
+    gtol: float = SENSITIVITY_GTOL,
     maxiter: int | None = None,
     return_state: bool = False,
 ):
@@ -504,9 +224,9 @@ def relaxed_energy(
     Returns ``J*`` (scalar), or ``(J*, u*, info)`` with ``return_state`` (``u*`` carries no
     derivative there; use :func:`relaxed_state` for that).
     """
-    ropts = _make_ropts(solver, gtol, maxiter)
-    phi, p, gamma, params = _f64(phi), _f64(p), _f64(gamma), _params64(params)
-    x, info = _relax_sg(lattice, ropts, _f64(u0), phi, p, params)
+    ropts = _relax_options(solver, gtol, maxiter)
+    phi, p, gamma, params = as_f64(phi), as_f64(p), as_f64(gamma), params64(params)
+    x, info = _relax_sg(lattice, ropts, as_f64(u0), phi, p, params)
     u = free_to_full(lattice, x)
     J = _envelope(lattice, u, phi, p, gamma, params)
     return (J, u, info) if return_state else J
@@ -618,16 +338,14 @@ def _next_event_primal(lattice, ropts, lopts, max_iter, ptol, x0, phi, p0, gamma
         p = s.p_eval
         first = s.it == 0
         scale = (p / s.p_x) ** (1.0 / nu)  # exact for the homogeneous energy
-        x, info = relax_free(
-            lattice, s.x * scale, phi, p, params, ropts.solver, ropts.gtol, ropts.maxiter
-        )
-        tr = _trace(lattice, x)
+        x, info = relax_free(lattice, s.x * scale, phi, p, params, ropts)
+        tr = free_trace(lattice, x)
         sm = p * (1.0 + tr) - gamma
         # F_m >= 0 means unstable: s_m for wet, -s_m for dry interface cells.
         F = jnp.where(iface, sign * sm, -jnp.inf)
         immediate = first & jnp.any((wet_if & (sm >= 0)) | (dry_if & (sm < 0)))
-        dx = _state_tangent(lattice, lopts, reg, x, phi, p, params, jnp.ones_like(p), zeros_params)
-        dF = sign * ((1.0 + tr) + p * _trace(lattice, dx))
+        dx = state_tangent(lattice, lopts, reg, x, phi, p, params, jnp.ones_like(p), zeros_params)
+        dF = sign * ((1.0 + tr) + p * free_trace(lattice, dx))
         unstable = jnp.max(F) >= 0
         lo = jnp.where(unstable, s.lo, jnp.maximum(s.lo, p))
         hi = jnp.where(unstable, jnp.minimum(s.hi, p), s.hi)
@@ -670,7 +388,7 @@ def _next_event_primal(lattice, ropts, lopts, max_iter, ptol, x0, phi, p0, gamma
     )
     s = lax.while_loop(cond, body, init)
     u = free_to_full(lattice, s.x)
-    sm = s.p_x * (1.0 + _trace(lattice, s.x)) - gamma
+    sm = s.p_x * (1.0 + free_trace(lattice, s.x)) - gamma
     F = jnp.where(iface, sign * sm, -jnp.inf)
     _, cell_now, _ = most_unstable(lattice, u, phi, s.p_x, gamma)
     cell = jnp.where(s.immediate, cell_now, jnp.argmax(F))
@@ -679,29 +397,29 @@ def _next_event_primal(lattice, ropts, lopts, max_iter, ptol, x0, phi, p0, gamma
     return p_star, cell, s.x, s.immediate, s.found, conv, jnp.maximum(s.it - 1, 0)
 
 
-_N_STATIC[_next_event_primal] = 4
+N_STATIC[_next_event_primal] = 4
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
 def _event_adjoint(lattice, lopts, x, cell, phi, p_star, params, reg):
     """Primal parts of the event-pressure tangent: the adjoint ``lam = H^{-1} d tr_m/dx`` and
     ``dF/dp = 1 + tr_m + p* dtr_m/dp``."""
-    w = jax.grad(lambda y: _trace(lattice, y)[cell])(x)
-    lam = _hessian_solve(lattice, lopts, reg, x, phi, p_star, params, w)
+    w = jax.grad(lambda y: free_trace(lattice, y)[cell])(x)
+    lam = hessian_solve(lattice, lopts, reg, x, phi, p_star, params, w)
     zeros_params = jax.tree.map(jnp.zeros_like, params)
-    dtr_dp = -jnp.vdot(lam, _dgrad(lattice, x, phi, p_star, params, 1.0, zeros_params))
-    dF_dp = 1.0 + _trace(lattice, x)[cell] + p_star * dtr_dp
+    dtr_dp = -jnp.vdot(lam, dgrad(lattice, x, phi, p_star, params, 1.0, zeros_params))
+    dF_dp = 1.0 + free_trace(lattice, x)[cell] + p_star * dtr_dp
     return lam, dF_dp
 
 
-_N_STATIC[_event_adjoint] = 1
+N_STATIC[_event_adjoint] = 1
 
 
 @functools.partial(jax.jit, static_argnums=(0,))
 def _event_tangent(lattice, lam, dF_dp, x, cell, phi, p_star, params, tparams, tgamma):
     """Linear in ``(tparams, tgamma)``: ``-(p* dtr_m - dgamma_m) / (dF/dp)`` with
     ``dtr_m = -lam . d(dJ~/dx)/dtheta``."""
-    dg = _dgrad(lattice, x, phi, p_star, params, jnp.zeros_like(p_star), tparams)
+    dg = dgrad(lattice, x, phi, p_star, params, jnp.zeros_like(p_star), tparams)
     dF = -p_star * jnp.vdot(lam, dg) - tgamma[cell]
     return -dF / dF_dp
 
@@ -714,11 +432,11 @@ def _event_pressure(lattice, lopts, p_star, x, cell, immediate, phi, p, gamma, p
 def _event_pressure_jvp(lattice, lopts, primals, tangents):
     p_star, x, cell, immediate, phi, p, gamma, params, reg = primals
     _, _, _, _, tphi, tp, tgamma, tparams, _ = tangents
-    _reject_phi(tphi)
-    tp, tgamma, tparams = _instantiate((tp, tgamma, tparams), (p, gamma, params))
+    reject_phi(tphi)
+    tp, tgamma, tparams = instantiate((tp, tgamma, tparams), (p, gamma, params))
     # Implicit function theorem on F(p*, theta) = p* (1 + tr U_m(p*; theta)) - gamma_m = 0 with
     # one adjoint solve: dtr_m = w . du, du = -H^{-1} dg  =>  dtr_m = -lam . dg, H lam = w.
-    lam, dF_dp = _call_primal(_event_adjoint, lattice, lopts, x, cell, phi, p_star, params, reg)
+    lam, dF_dp = call_primal(_event_adjoint, lattice, lopts, x, cell, phi, p_star, params, reg)
     t_branch = _event_tangent(lattice, lam, dF_dp, x, cell, phi, p_star, params, tparams, tgamma)
     return p_star, jnp.where(immediate, tp, t_branch)
 
@@ -735,7 +453,7 @@ def next_event_pressure(
     params: Params,
     *,
     solver: str = "auto",
-    gtol: float = DEFAULT_GTOL,
+    gtol: float = SENSITIVITY_GTOL,
     maxiter: int | None = None,
     ptol: float = 1e-13,
     max_newton: int = 30,
@@ -778,19 +496,19 @@ def next_event_pressure(
     Returns:
       :class:`NextEvent`.
     """
-    ropts = _make_ropts(solver, gtol, maxiter)
-    lopts, reg = _make_lopts(ridge, mask_unsupported, cg_rtol, cg_maxiter)
+    ropts = _relax_options(solver, gtol, maxiter)
+    lopts, reg = tangent_options(ridge, mask_unsupported, cg_rtol, cg_maxiter)
     if not (isinstance(ptol, float) and 0 < ptol < 1):
         raise ValueError(f"ptol must be a float in (0, 1), got {ptol!r}")
     if isinstance(max_newton, bool) or not isinstance(max_newton, int) or max_newton < 1:
         raise ValueError(f"max_newton must be an integer >= 1, got {max_newton!r}")
-    u, phi, p, gamma, params = _f64(u), _f64(phi), _f64(p), _f64(gamma), _params64(params)
-    primal_args = _sg64((full_to_free(lattice, u), phi, p, gamma, params))
-    p_star, cell, x, immediate, found, conv, it = _call_primal(
+    u, phi, p, gamma, params = as_f64(u), as_f64(phi), as_f64(p), as_f64(gamma), params64(params)
+    primal_args = stop_gradient64((full_to_free(lattice, u), phi, p, gamma, params))
+    p_star, cell, x, immediate, found, conv, it = call_primal(
         _next_event_primal, lattice, ropts, lopts, max_newton, ptol, *primal_args, reg
     )
     p_out = _event_pressure(lattice, lopts, p_star, x, cell, immediate, phi, p, gamma, params, reg)
-    u_out = free_to_full(lattice, _implicit(lattice, lopts, x, phi, p_out, params, reg))
+    u_out = free_to_full(lattice, implicit_state(lattice, lopts, x, phi, p_out, params, reg))
     margin = (p_out * (1.0 + volumetric_strain(lattice, u_out)) - gamma)[cell]
     return NextEvent(p_out, cell, u_out, margin, immediate, found, conv, it)
 
@@ -841,8 +559,8 @@ def onset_pressure(K, G, dgamma=None, nu: float = 2.0, *, gamma_min=None):
     if gamma_min is None:
         if dgamma is None:
             raise ValueError("onset_pressure needs dgamma or gamma_min")
-        gamma_min = 1.0 - _f64(dgamma)
-    K, G, gamma_min = jnp.broadcast_arrays(_f64(K), _f64(G), _f64(gamma_min))
+        gamma_min = 1.0 - as_f64(dgamma)
+    K, G, gamma_min = jnp.broadcast_arrays(as_f64(K), as_f64(G), as_f64(gamma_min))
     return _onset(K, G, gamma_min, float(nu))
 
 
@@ -855,7 +573,7 @@ def gamma_parameter(K, G, dgamma, p=None, nu: float = 2.0):
     """
     if p is None:
         p = onset_pressure(K, G, dgamma, nu)
-    return analytic.gamma_parameter(_f64(K), _f64(G), _f64(dgamma), p=_f64(p), nu=nu)
+    return analytic.gamma_parameter(as_f64(K), as_f64(G), as_f64(dgamma), p=as_f64(p), nu=nu)
 
 
 # --------------------------------------------------------------------------------------------
@@ -877,7 +595,7 @@ def _zero_tangent(x):
 
 
 def _flip_jvp(lattice, primals, tangents):
-    if not _all_zero(tangents):
+    if not all_symbolic_zero(tangents):
         raise NotDifferentiableError(_FLIP_MESSAGE)
     out = _flip(lattice, *primals)
     return out, jax.tree.map(_zero_tangent, out)
@@ -896,4 +614,4 @@ def flip_cell(lattice: TriangularLattice, u, phi, p, gamma):
     :class:`NotDifferentiableError`. Apply ``jax.lax.stop_gradient`` to the inputs to hold the
     choice fixed deliberately.
     """
-    return _flip(lattice, _f64(u), _f64(phi), _f64(p), _f64(gamma))
+    return _flip(lattice, as_f64(u), as_f64(phi), as_f64(p), as_f64(gamma))

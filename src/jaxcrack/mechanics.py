@@ -29,6 +29,7 @@ __all__ = [
     "volumetric_strain",
     "energy",
     "mechanical_energy",
+    "mechanical_energy_autodiff",
     "margins",
     "free_to_full",
     "full_to_free",
@@ -116,7 +117,7 @@ def mechanical_energy(lattice: TriangularLattice, u, phi, p, params: Params):
     - second derivatives (``jax.jvp`` of the gradient, ``jax.hessian``) by plain autodiff of
       the gather form, as before.
 
-    Values equal those of plain autodiff (``_mechanical_energy_autodiff``) up to rounding
+    Values equal those of plain autodiff (``mechanical_energy_autodiff``) up to rounding
     (tests/test_energy.py: 1e-13 relative for value and gradient, 1e-12 for second
     derivatives).
     """
@@ -303,7 +304,7 @@ def _grad_u_jvp(lattice, nu, b, primals, tangents):
     return out, t
 
 
-def _mechanical_energy_autodiff(lattice: TriangularLattice, u, phi, p, params: Params):
+def mechanical_energy_autodiff(lattice: TriangularLattice, u, phi, p, params: Params):
     """Reference: :func:`mechanical_energy` by plain autodiff of the ``(M, 3)`` gather.
 
     The implementation before the custom JVP; tests and scripts/bench_energy.py compare with it.

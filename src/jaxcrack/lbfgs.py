@@ -1,0 +1,175 @@
+"""L-BFGS on a gradient, with the derivative-driven line search of :mod:`jaxcrack.linesearch`.
+
+The in-house quasi-Newton solver behind ``"lbfgs"``, ``"plbfgs"``, ``"plbfgs-strip"``,
+``"plbfgs-restart"`` and the first and last stages of ``"auto"``. It runs under ``jit`` and
+``vmap``; a preconditioner ``hinv`` replaces the scaled identity of the two-loop recursion.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from .contract import inf_norm, relax_info
+from .linesearch import wolfe_line_search
+
+__all__ = ["MEMORY", "lbfgs_minimize", "two_loop"]
+
+# Stored curvature pairs.
+MEMORY = 10
+
+
+class _LBFGSState(NamedTuple):
+    x: jax.Array
+    f: jax.Array
+    g: jax.Array
+    S: jax.Array
+    Y: jax.Array
+    rho: jax.Array
+    count: jax.Array
+    it: jax.Array
+    nge: jax.Array
+    stalled: jax.Array
+
+
+def two_loop(g, S, Y, rho, count, m, hinv=None):
+    newest = (count - 1) % m
+    order = (newest - jnp.arange(m)) % m  # newest to oldest
+
+    def first(q, i):
+        a = rho[i] * jnp.vdot(S[i], q)
+        return q - a * Y[i], a
+
+    q, alphas = lax.scan(first, g, order)
+    if hinv is None:
+        sy = jnp.vdot(S[newest], Y[newest])
+        yy = jnp.vdot(Y[newest], Y[newest])
+        scale = jnp.where((count > 0) & (yy > 0), sy / jnp.where(yy > 0, yy, 1.0), 1.0)
+        r = scale * q
+    else:
+        r = hinv(q)
+
+    def second(r, ia):
+        i, a = ia
+        b = rho[i] * jnp.vdot(Y[i], r)
+        return r + S[i] * (a - b), None
+
+    r, _ = lax.scan(second, r, (order[::-1], alphas[::-1]))
+    return -r
+
+
+def lbfgs_minimize(
+    grad_fn,
+    x0,
+    gtol,
+    maxiter,
+    memory: int = MEMORY,
+    first_step: float = 1e-3,
+    hinv=None,
+    value_and_grad_fn=None,
+    armijo_ftol: float = 0.0,
+):
+    """Minimise a function given its gradient ``grad_fn`` (pure, jit/vmap-safe).
+
+    Args:
+      grad_fn: ``x -> dJ/dx``, same shape as ``x0`` (1-D).
+      x0: ``(n,)`` start.
+      gtol: stop when ``max|g| <= gtol``.
+      maxiter: cap on outer iterations.
+      memory: number of stored curvature pairs.
+      first_step: length (max-norm) of the first, steepest-descent trial step (without
+        ``hinv``).
+      hinv: optional preconditioner ``q -> H0^{-1} q``, a symmetric positive definite
+        approximation of the inverse Hessian. It replaces the scaled identity of the two-loop
+        recursion and gives the first step ``-H0^{-1} g`` (a Newton step for the reference
+        operator).
+      value_and_grad_fn: optional ``x -> (J, dJ/dx)``. With it every step must also decrease
+        ``J`` (Armijo with the slack ``armijo_ftol``, far above rounding:
+        :func:`~jaxcrack.linesearch.wolfe_line_search`), so the iteration is a descent method;
+        it then replaces ``grad_fn``. Without it only the curvature test holds, and a step may
+        climb over a barrier where ``J`` is not convex.
+      armijo_ftol: the Armijo slack relative to ``1 + |J|`` (the solvers pass
+        :attr:`~jaxcrack.options.RelaxOptions.armijo_ftol`).
+    Returns:
+      ``(x, RelaxInfo)``.
+    """
+    n = x0.shape[0]
+    vg_fn = value_and_grad_fn
+    if vg_fn is None:
+        f0, g0 = jnp.zeros((), x0.dtype), grad_fn(x0)
+    else:
+        f0, g0 = vg_fn(x0)
+    init = _LBFGSState(
+        x=x0,
+        f=f0,
+        g=g0,
+        S=jnp.zeros((memory, n), x0.dtype),
+        Y=jnp.zeros((memory, n), x0.dtype),
+        rho=jnp.zeros((memory,), x0.dtype),
+        count=jnp.array(0),
+        it=jnp.array(0),
+        nge=jnp.array(1),
+        stalled=jnp.array(False),
+    )
+
+    def cond(s):
+        gn = inf_norm(s.g)
+        return (gn > gtol) & jnp.isfinite(gn) & (s.it < maxiter) & ~s.stalled
+
+    def body(s):
+        # With no stored pairs the two-loop recursion already returns the preconditioned
+        # steepest-descent direction; it is recomputed only if the quasi-Newton direction is not
+        # a descent direction (rare; lax.cond skips the extra preconditioner solve otherwise).
+        d = two_loop(s.g, s.S, s.Y, s.rho, s.count, memory, hinv)
+        dphi0 = jnp.vdot(s.g, d)
+        gn = inf_norm(s.g)
+
+        def steepest(g):
+            if hinv is None:
+                return -g * (first_step / jnp.where(gn > 0, gn, 1.0))
+            return -hinv(g)
+
+        fresh = (s.count == 0) | ~(dphi0 < 0) | ~jnp.isfinite(dphi0)
+        if hinv is None:
+            d = jnp.where(fresh, steepest(s.g), d)
+        else:
+            d = lax.cond(~(dphi0 < 0) | ~jnp.isfinite(dphi0), steepest, lambda g: d, s.g)
+        dphi0 = jnp.vdot(s.g, d)
+        a, f_new, g_new, nev, ok = wolfe_line_search(
+            vg_fn, grad_fn, s.x, d, dphi0, jnp.ones((), s.x.dtype), s.f, ftol=armijo_ftol
+        )
+        step = a * d
+        y = g_new - s.g
+        sy = jnp.vdot(step, y)
+        good = ok & (sy > 1e-14 * jnp.sqrt(jnp.vdot(step, step) * jnp.vdot(y, y)))
+        slot = s.count % memory
+        # Only one history row changes; a pair with rho = 0 is ignored by the recursion, so a
+        # reset clears rho and the counter instead of copying the whole (m, n) history.
+        S = s.S.at[slot].set(jnp.where(good, step, s.S[slot]))
+        Y = s.Y.at[slot].set(jnp.where(good, y, s.Y[slot]))
+        rho = s.rho.at[slot].set(jnp.where(good, 1.0 / jnp.where(sy != 0, sy, 1.0), s.rho[slot]))
+        moved = a > 0
+        # A failed search from a fresh (steepest-descent) start cannot make progress: stop and
+        # report non-convergence rather than spin until maxiter.
+        reset = ~ok
+        count = jnp.where(good, s.count + 1, jnp.where(reset, 0, s.count))
+        rho = jnp.where(reset, jnp.zeros_like(rho), rho)
+        return _LBFGSState(
+            x=jnp.where(moved, s.x + step, s.x),
+            f=jnp.where(moved, f_new, s.f),
+            g=jnp.where(moved, g_new, s.g),
+            S=S,
+            Y=Y,
+            rho=rho,
+            count=count,
+            it=s.it + 1,
+            nge=s.nge + nev,
+            stalled=~moved & fresh,
+        )
+
+    s = lax.while_loop(cond, body, init)
+    gn = inf_norm(s.g)
+    return s.x, relax_info(s.it, s.nge, gn, s.x, gtol)

@@ -1,0 +1,185 @@
+"""Options objects: every tunable of a relaxation and of a run, validated once, hashable.
+
+:class:`RelaxOptions` holds everything that changes the traced code of a relaxation (the solver
+name, its tolerance and iteration cap, and the constants of the ``auto`` composition and of the
+line search). It is a frozen dataclass, so it is the static argument of every jitted function
+and part of each compile-cache key: changing a field compiles anew, and nothing is read from
+module globals at trace time.
+
+:class:`RunOptions` holds the ten options that define a run (they enter a run directory's
+fingerprint, :mod:`jaxcrack.rundir`). :func:`jaxcrack.simulate`, :func:`jaxcrack.simulate_batch`,
+the :class:`~jaxcrack.invasion.Runner`, the run directories, the sweeps and the command line all
+build one of these at once from their keyword arguments, so each default is written here only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from ._checks import check_positive, check_range
+
+__all__ = [
+    "SOLVERS",
+    "DEFAULT_GTOL",
+    "DEFAULT_MAXITER",
+    "RelaxOptions",
+    "RunOptions",
+    "RUN_OPTION_NAMES",
+    "ON_NONCONVERGENCE",
+    "STARTS",
+]
+
+# The names of the solver registry (jaxcrack.solvers.REGISTRY has exactly these keys).
+SOLVERS = (
+    "auto",
+    "plbfgs",
+    "newton",
+    "newton-tr",
+    "plbfgs-strip",
+    "plbfgs-restart",
+    "lbfgs",
+    "jaxopt-lbfgs",
+    "jaxopt-ncg",
+    "optax-lbfgs",
+)
+# max_n |dJ~/du_n| at which a relaxation has converged; docs/convergence.md justifies 1e-9.
+DEFAULT_GTOL = 1e-9
+DEFAULT_MAXITER = 20000
+ON_NONCONVERGENCE = ("warn", "raise", "stop")
+STARTS = ("onset", "zero")
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
+
+
+def _plain(v):
+    """NumPy scalars as Python scalars (JSON and hashing see the same value)."""
+    if isinstance(v, np.integer):
+        return int(v)
+    if isinstance(v, np.floating):
+        return float(v)
+    return v
+
+
+@dataclasses.dataclass(frozen=True)
+class RelaxOptions:
+    """How one relaxation (procedure P1) is solved.
+
+    solver: one of :data:`SOLVERS`. gtol: stop when ``max_n |dJ~/du_n| <= gtol`` (an absolute
+    force per vertex, units ``v_w p_gamma`` per cell edge). maxiter: iteration cap (``None``:
+    :data:`DEFAULT_MAXITER`). auto_switch: L-BFGS iterations of ``auto``'s first stage before it
+    hands over to Newton. descent_line_search: the in-house L-BFGS line search also tests the
+    energy decrease (Armijo); ``False`` restores the derivative-only search (scripts/
+    s3_diagnosis.py compares them). armijo_ftol: the Armijo slack relative to ``1 + |J~|``,
+    about 1000x the rounding error of ``J~`` at 40x40.
+    """
+
+    solver: str = "auto"
+    gtol: float = DEFAULT_GTOL
+    maxiter: int | None = None
+    auto_switch: int = 1000
+    descent_line_search: bool = True
+    armijo_ftol: float = 1e-11
+
+    def __post_init__(self):
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
+        g = self.gtol
+        if not (isinstance(g, (int, float, np.integer, np.floating)) and g > 0):
+            raise ValueError(f"gtol must be a float > 0, got {g!r}")
+        object.__setattr__(self, "gtol", float(g))
+        if self.maxiter is not None:
+            if not _is_int(self.maxiter) or self.maxiter < 1:
+                raise ValueError(f"maxiter must be an integer >= 1, got {self.maxiter!r}")
+            object.__setattr__(self, "maxiter", int(self.maxiter))
+        if not _is_int(self.auto_switch) or self.auto_switch < 1:
+            raise ValueError(f"auto_switch must be an integer >= 1, got {self.auto_switch!r}")
+        if not isinstance(self.descent_line_search, bool):
+            raise ValueError(
+                f"descent_line_search must be True or False, got {self.descent_line_search!r}"
+            )
+        check_positive("armijo_ftol", self.armijo_ftol, strict=False)
+        object.__setattr__(self, "armijo_ftol", float(self.armijo_ftol))
+
+    @property
+    def iteration_cap(self) -> int:
+        """``maxiter``, or :data:`DEFAULT_MAXITER` when it is ``None``."""
+        return DEFAULT_MAXITER if self.maxiter is None else self.maxiter
+
+    def replace(self, **changes) -> RelaxOptions:
+        return dataclasses.replace(self, **changes)
+
+
+@dataclasses.dataclass(frozen=True)
+class RunOptions:
+    """The options that define a run (the keyword options of :func:`jaxcrack.simulate`).
+
+    stop_depth: stop once ``X_max >= stop_depth`` (a fraction of H in ``(0, 1]``).
+    stop_dry_fraction: stop once the dry fraction reaches it (``(0, 1]``). max_events: stop
+    after this many flips (``>= 1``). p_max: stop when p would exceed it (``> 0``; ``None``:
+    ``p_onset + 20 dgamma``). solver, gtol, maxiter: the relaxation, see :class:`RelaxOptions`.
+    snapshot_every: keep ``(u, phi, p)`` every this many events (``>= 1``). on_nonconvergence:
+    one of :data:`ON_NONCONVERGENCE`. start: one of :data:`STARTS`.
+
+    Values are kept as given (NumPy scalars become Python scalars), so :meth:`to_dict` is what a
+    run directory's manifest and fingerprint have always held.
+    """
+
+    stop_depth: float | None = None
+    stop_dry_fraction: float | None = None
+    max_events: int | None = None
+    p_max: float | None = None
+    solver: str = "auto"
+    gtol: float = DEFAULT_GTOL
+    maxiter: int | None = None
+    snapshot_every: int | None = None
+    on_nonconvergence: str = "warn"
+    start: str = "onset"
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            object.__setattr__(self, f.name, _plain(getattr(self, f.name)))
+        if self.stop_depth is not None:
+            check_range("stop_depth", self.stop_depth, 0.0, 1.0, closed=(False, True))
+        if self.stop_dry_fraction is not None:
+            check_range("stop_dry_fraction", self.stop_dry_fraction, 0.0, 1.0, closed=(False, True))
+        if self.max_events is not None and (not _is_int(self.max_events) or self.max_events < 1):
+            raise ValueError(f"max_events must be an integer >= 1, got {self.max_events!r}")
+        if self.p_max is not None:
+            check_positive("p_max", self.p_max)
+        if self.snapshot_every is not None and (
+            not _is_int(self.snapshot_every) or self.snapshot_every < 1
+        ):
+            raise ValueError(f"snapshot_every must be an integer >= 1, got {self.snapshot_every!r}")
+        if self.on_nonconvergence not in ON_NONCONVERGENCE:
+            raise ValueError(
+                "on_nonconvergence must be 'warn', 'raise' or 'stop', got "
+                f"{self.on_nonconvergence!r}"
+            )
+        if self.start not in STARTS:
+            raise ValueError(f"start must be 'onset' or 'zero', got {self.start!r}")
+        RelaxOptions(self.solver, self.gtol, self.maxiter)  # validates these three
+
+    @property
+    def relax(self) -> RelaxOptions:
+        """The :class:`RelaxOptions` of every relaxation of the run."""
+        return RelaxOptions(self.solver, self.gtol, self.maxiter)
+
+    def to_dict(self) -> dict:
+        """``{name: value}`` in :data:`RUN_OPTION_NAMES` order (JSON scalars)."""
+        return {name: getattr(self, name) for name in RUN_OPTION_NAMES}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> RunOptions:
+        """From a dict holding some of the names (the rest take their defaults); other keys
+        are ignored."""
+        return cls(**{k: d[k] for k in RUN_OPTION_NAMES if k in d})
+
+    def replace(self, **changes) -> RunOptions:
+        return dataclasses.replace(self, **changes)
+
+
+RUN_OPTION_NAMES = tuple(f.name for f in dataclasses.fields(RunOptions))

@@ -1,0 +1,247 @@
+"""The solver registry: every relaxation solver behind one contract (:mod:`jaxcrack.contract`).
+
+``REGISTRY[name](problem, x0, options) -> (x, RelaxInfo)`` for each name of
+:data:`~jaxcrack.options.SOLVERS`:
+
+- ``"lbfgs"``: plain L-BFGS (:mod:`jaxcrack.lbfgs`).
+- ``"plbfgs"``: L-BFGS whose initial inverse Hessian is the exact inverse of the all-wet
+  uniaxial-state Hessian at the current ``p`` (:mod:`jaxcrack.precond`: FFT in y,
+  block-tridiagonal solve in x, ``O(N log N)``).
+- ``"plbfgs-strip"``: the same with the operator homogenised over each strip from the per-cell
+  Hessians of the warm start, so it follows a growing dry region; ``"plbfgs-restart"`` rebuilds
+  that operator every 300 iterations.
+- ``"newton"``: projected Newton with sparse direct solves on the host; ``"newton-tr"``:
+  trust-region Newton-Krylov (:mod:`jaxcrack.newton`).
+- ``"jaxopt-lbfgs"``, ``"jaxopt-ncg"``, ``"optax-lbfgs"``: library minimisers
+  (:mod:`jaxcrack.adapters`).
+- ``"auto"`` (the default): a composition of stages, descent first and Newton near the minimum
+  (DESIGN.md section 3), built with :func:`fallback` -- see :func:`auto`.
+
+A *stage* is ``stage(problem, x, options, previous) -> (x, RelaxInfo)``, where ``previous`` is
+the :class:`RelaxInfo` of the stage before it (its budget may depend on it). Every solver reads
+all its tunables from the :class:`~jaxcrack.options.RelaxOptions` it is given, so they are part
+of the compile-cache key.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jax import lax
+
+from . import precond
+from .adapters import jaxopt_minimize, optax_minimize
+from .contract import Problem, combine_info, inf_norm, relax_info
+from .lbfgs import lbfgs_minimize
+from .mechanics import free_to_full
+from .newton import element_hessians, projected_newton, trust_region_newton
+from .options import SOLVERS, RelaxOptions
+
+__all__ = [
+    "REGISTRY",
+    "AUTO_NEWTON_ITERATIONS",
+    "RESTART_CHUNK",
+    "KEEPS_CONVERGED_START",
+    "preconditioner",
+    "hess_blocks",
+    "fallback",
+    "auto",
+    "solve",
+]
+
+# Newton iterations of auto's second stage.
+AUTO_NEWTON_ITERATIONS = 50
+# Iterations between rebuilds of plbfgs-restart's strip operator.
+RESTART_CHUNK = 300
+
+
+def preconditioner(lattice, p, params, x=None):
+    """``q -> P^{-1} q`` for the uniform-state operator at ``p``, or (given the state ``x``
+    ``(2 N_free,)``) the strip-homogenised operator of its per-cell Hessians."""
+    H = precond.uniform_gradient_hessian(lattice, p, params)
+    if x is not None:
+        Hc = precond.cell_gradient_hessians(lattice, free_to_full(lattice, x), params)
+        H = precond.strip_average(lattice, Hc, H)
+    factor = precond.factorize(lattice, H)
+    return lambda q: precond.apply_inverse(lattice, factor, q)
+
+
+def hess_blocks(lattice, params):
+    """``x -> (M, 6, 6)`` element Hessians of ``f~_e``, projected onto their PSD part."""
+
+    def blocks(x):
+        H_D = precond.cell_gradient_hessians(lattice, free_to_full(lattice, x), params)
+        return element_hessians(lattice, H_D)
+
+    return blocks
+
+
+def _descent_vg(pb: Problem, opts: RelaxOptions):
+    # With J~ beside the gradient, the L-BFGS line search also tests the energy decrease.
+    return pb.value_and_grad_fn if opts.descent_line_search else None
+
+
+def _plbfgs_stage(pb, x0, opts, maxiter, x_strip=None):
+    return lbfgs_minimize(
+        pb.grad_fn,
+        x0,
+        opts.gtol,
+        maxiter,
+        hinv=preconditioner(pb.lattice, pb.p, pb.params, x_strip),
+        value_and_grad_fn=_descent_vg(pb, opts),
+        armijo_ftol=opts.armijo_ftol,
+    )
+
+
+def _lbfgs(pb, x0, opts):
+    return lbfgs_minimize(
+        pb.grad_fn,
+        x0,
+        opts.gtol,
+        opts.iteration_cap,
+        value_and_grad_fn=_descent_vg(pb, opts),
+        armijo_ftol=opts.armijo_ftol,
+    )
+
+
+def _plbfgs(pb, x0, opts):
+    return _plbfgs_stage(pb, x0, opts, opts.iteration_cap)
+
+
+def _plbfgs_strip(pb, x0, opts):
+    return _plbfgs_stage(pb, x0, opts, opts.iteration_cap, x_strip=x0)
+
+
+def _plbfgs_restart(pb, x0, opts):
+    """Strip-homogenised preconditioned L-BFGS, rebuilt from the current state every
+    :data:`RESTART_CHUNK` iterations (the memory is dropped at each rebuild)."""
+    maxiter = opts.iteration_cap
+
+    def cond(c):
+        x, it, nge, gn = c
+        return (gn > opts.gtol) & jnp.isfinite(gn) & (it < maxiter)
+
+    def body(c):
+        x, it, nge, gn = c
+        x, info = _plbfgs_stage(pb, x, opts, jnp.minimum(RESTART_CHUNK, maxiter - it), x_strip=x)
+        return x, it + info.iterations, nge + info.grad_evals, info.grad_norm
+
+    c = (x0, jnp.array(0), jnp.array(1), inf_norm(pb.grad_fn(x0)))
+    x, it, nge, gn = lax.while_loop(cond, body, c)
+    return x, relax_info(it, nge, gn, x, opts.gtol)
+
+
+def _newton_stage(pb, x0, opts, maxiter):
+    x, it, nge, gn = projected_newton(
+        pb.grad_fn, hess_blocks(pb.lattice, pb.params), pb.lattice, x0, opts.gtol, maxiter
+    )
+    return x, relax_info(it, nge, gn, x, opts.gtol)
+
+
+def _newton(pb, x0, opts):
+    return _newton_stage(pb, x0, opts, opts.iteration_cap)
+
+
+def _newton_tr(pb, x0, opts):
+    hinv = preconditioner(pb.lattice, pb.p, pb.params)
+    x, it, nge, gn = trust_region_newton(pb.grad_fn, x0, opts.gtol, opts.iteration_cap, hinv)
+    return x, relax_info(it, nge, gn, x, opts.gtol)
+
+
+def _jaxopt(kind):
+    def run(pb, x0, opts):
+        return jaxopt_minimize(kind, pb.fun, pb.grad_fn, x0, opts.gtol, opts.iteration_cap)
+
+    return run
+
+
+def _optax(pb, x0, opts):
+    return optax_minimize(pb.fun, pb.grad_fn, x0, opts.gtol, opts.iteration_cap)
+
+
+def fallback(first, then):
+    """The stage that runs ``first`` and, if it did not converge, ``then`` from its state.
+
+    Where neither converges, the state with the smaller ``max|grad|`` is kept (every stage
+    descends, so either is below the warm start); the info is :func:`combine_info`.
+    """
+
+    def stage(pb, x0, opts, previous=None):
+        x, info = first(pb, x0, opts, previous)
+
+        def more(x):
+            x2, info2 = then(pb, x, opts, info)
+            return jnp.where(info2.grad_norm < info.grad_norm, x2, x), combine_info(info, info2)
+
+        return lax.cond(info.converged, lambda x: (x, info), more, x)
+
+    return stage
+
+
+def _auto_descent(pb, x0, opts, previous):
+    return _plbfgs_stage(pb, x0, opts, min(opts.auto_switch, opts.iteration_cap))
+
+
+def _auto_newton(pb, x0, opts, previous):
+    return _newton_stage(pb, x0, opts, AUTO_NEWTON_ITERATIONS)
+
+
+def _auto_continue(pb, x0, opts, previous):
+    # The rest of the budget after the descent stage and Newton's iterations.
+    budget = jnp.maximum(opts.iteration_cap - opts.auto_switch - previous.iterations, 1)
+    return _plbfgs_stage(pb, x0, opts, budget)
+
+
+_AUTO_TAIL = fallback(_auto_newton, _auto_continue)
+_AUTO = fallback(_auto_descent, _AUTO_TAIL)
+
+
+def auto(pb: Problem, x0, opts: RelaxOptions):
+    """The default, descent first and Newton near the minimum (DESIGN.md section 3):
+
+    1. L-BFGS preconditioned by the uniform-state operator, up to ``opts.auto_switch``
+       iterations (this alone converges every event of the crack-like and IP-like regimes
+       measured);
+    2. if not converged (the shear-band regime), projected Newton with sparse direct solves
+       from the descended state, up to 50 iterations;
+    3. if Newton stalls, the L-BFGS of stage 1 again from Newton's state, for the rest of the
+       ``maxiter`` budget.
+
+    Measured on the first S3 event at 40x40 (K = G = 1e3, docs/benchmarks.md): the minimum has
+    about 150 wet shear-band cells with ``b tr U`` between 0.9 and 1, within ``1e-6`` in tr U of
+    the edge of the C1 band of g, where the curvature of ``f~_e`` in tr U jumps from about
+    ``5e5`` to 0. Newton's quadratic model holds only inside that sliver, so stage 2 (and
+    newton-tr) stalls there; at 24x24 stage 2 converges after stage 1. Stage 3 was
+    strip-preconditioned restarts, which drop the L-BFGS memory every 300 iterations; on that
+    event they ended at max|grad| 8.4e-9 after 21009 iterations, the continuation converged
+    after 15924.
+    """
+    if opts.iteration_cap <= opts.auto_switch:
+        return _auto_descent(pb, x0, opts, None)
+    return _AUTO(pb, x0, opts)
+
+
+REGISTRY = {
+    "auto": auto,
+    "plbfgs": _plbfgs,
+    "newton": _newton,
+    "newton-tr": _newton_tr,
+    "plbfgs-strip": _plbfgs_strip,
+    "plbfgs-restart": _plbfgs_restart,
+    "lbfgs": _lbfgs,
+    "jaxopt-lbfgs": _jaxopt("jaxopt-lbfgs"),
+    "jaxopt-ncg": _jaxopt("jaxopt-ncg"),
+    "optax-lbfgs": _optax,
+}
+assert tuple(REGISTRY) == SOLVERS, "the registry and options.SOLVERS must list the same names"
+
+
+# The solvers that return the warm start unchanged (0 iterations) when it already satisfies
+# gtol; jaxopt's loops test their own l2 criterion and may still take steps. The driver skips
+# the start relaxation (and its compilation) for these when the analytic start is an
+# equilibrium; tests/test_solver_contract.py checks the property for every name.
+KEEPS_CONVERGED_START = frozenset(SOLVERS) - {"jaxopt-lbfgs", "jaxopt-ncg"}
+
+
+def solve(pb: Problem, x0, opts: RelaxOptions) -> tuple:
+    """Relax ``pb`` from ``x0`` with the solver ``opts.solver``: ``(x, RelaxInfo)``."""
+    return REGISTRY[opts.solver](pb, x0, opts)

@@ -1,0 +1,321 @@
+"""The jitted event step: advance one lane (or a vmapped batch of lanes) to its next flip.
+
+One call of :func:`advance`:
+
+1. while no interface cell is unstable: raise ``p`` by one grid step ``dp`` and relax (P1);
+   the warm start is the old state scaled by ``(p_new/p_old)^(1/nu)``, which is the exact
+   relaxed state of the homogeneous energy at fixed phi, so these relaxations are short;
+2. flip the most unstable interface cell (:mod:`jaxcrack.flip_rule`) and relax again.
+
+Pressures live on the grid ``p_n = n dp``. The step is a pure function of an immutable
+:class:`InvasionState`; ``phi`` is a float mask so nothing retraces as cells flip. The
+relaxation options are a static :class:`~jaxcrack.options.RelaxOptions`. Batched lanes run in
+lockstep; each stops on its own condition and then idles. With several local devices the lanes
+are split over them (``jax.shard_map`` over a mesh axis ``"seeds"``), each device vmapping its
+own block.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from . import analytic
+from .contract import no_relaxation
+from .flip_rule import most_unstable
+from .mechanics import free_to_full, full_to_free, mechanical_energy
+from .observables import Observables, observables
+from .options import RelaxOptions
+from .params import Params
+from .relaxation import relax_free
+from .schema import COLUMNS, STOP_CODES
+
+_R = STOP_CODES
+
+__all__ = [
+    "InvasionState",
+    "StepRecord",
+    "Stops",
+    "SEED_AXIS",
+    "relax_state",
+    "advance",
+    "seed_mesh",
+    "over_lanes",
+    "compiled_advance",
+    "compiled_relax",
+    "compiled_start_check",
+    "seed_shards",
+    "initial_state",
+]
+
+
+class InvasionState(NamedTuple):
+    """State of one lane between events (immutable pytree).
+
+    u: ``(N, 2)`` relaxed displacements; phi: ``(M,)`` float 0/1; p_index: int, ``p = p_index dp``;
+    n_events: flips so far; done: the lane has stopped; reason: index into
+    :data:`~jaxcrack.schema.STOP_REASONS`.
+    """
+
+    u: jax.Array
+    phi: jax.Array
+    p_index: jax.Array
+    n_events: jax.Array
+    done: jax.Array
+    reason: jax.Array
+
+
+# What one call of advance did, per lane: whether it flipped and at which pressure, every
+# column of the event schema, and the lane's status after the call.
+StepRecord = NamedTuple(
+    "StepRecord",
+    [("flipped", jax.Array), ("p", jax.Array)]
+    + [(name, jax.Array) for name, _ in COLUMNS]
+    + [("finite", jax.Array), ("done", jax.Array), ("reason", jax.Array)],
+)
+StepRecord.__doc__ = (
+    "What one call of :func:`advance` did (scalars per lane): ``flipped``, ``p``, every column "
+    "of :data:`jaxcrack.schema.EVENT_SCHEMA`, then ``finite``, ``done`` and ``reason``."
+)
+
+
+class Stops(NamedTuple):
+    """The traced stop conditions of a run (scalars shared by all lanes)."""
+
+    stop_depth: jax.Array
+    stop_dry_fraction: jax.Array
+    p_max_index: jax.Array
+    max_events: jax.Array
+
+
+def relax_state(lattice, options: RelaxOptions, u, phi, p, params):
+    """Relax the full displacements ``u`` ``(N, 2)`` at fixed ``phi`` and ``p``:
+    ``(u, RelaxInfo)``."""
+    x, info = relax_free(lattice, full_to_free(lattice, u), phi, p, params, options)
+    return free_to_full(lattice, x), info
+
+
+def advance(
+    lattice, options: RelaxOptions, state: InvasionState, gamma, params: Params, stops: Stops
+):
+    """Advance one lane to its next flip (pure; see the module docstring).
+
+    Returns ``(new_state, StepRecord)``. A lane that is already done is returned unchanged.
+    """
+    dp = params.dp
+    active = ~state.done
+
+    def p_of(k):
+        return k.astype(jnp.float64) * dp
+
+    any0, _, _ = most_unstable(lattice, state.u, state.phi, p_of(state.p_index), gamma)
+    has_wet = jnp.any(state.phi < 0.5)
+
+    # (P2) raise p until some interface cell is unstable.
+    def cond(c):
+        u, k, any_u, n, nge, conv, finite = c
+        return active & has_wet & ~any_u & finite & (k < stops.p_max_index)
+
+    def body(c):
+        u, k, any_u, n, nge, conv, finite = c
+        k_new = k + 1
+        p_old, p_new = p_of(k), p_of(k_new)
+        scale = jnp.where(
+            p_old > 0, (p_new / jnp.where(p_old > 0, p_old, 1.0)) ** (1 / params.nu), 1.0
+        )
+        u, info = relax_state(lattice, options, u * scale, state.phi, p_new, params)
+        any_u, _, _ = most_unstable(lattice, u, state.phi, p_new, gamma)
+        finite = jnp.all(jnp.isfinite(u))
+        return (u, k_new, any_u, n + 1, nge + info.grad_evals, conv & info.converged, finite)
+
+    c0 = (
+        state.u,
+        state.p_index,
+        any0,
+        jnp.array(0),
+        jnp.array(0),
+        jnp.array(True),
+        jnp.array(True),
+    )
+    u, k, any_u, n_ps, nge_ps, conv_ps, finite = lax.while_loop(cond, body, c0)
+    p = p_of(k)
+
+    # (P3) flip the most unstable cell and relax.
+    _, cell, margin = most_unstable(lattice, u, state.phi, p, gamma)
+    flip = active & any_u & finite
+    new_val = 1.0 - state.phi[cell]
+    phi = jnp.where(flip, state.phi.at[cell].set(new_val), state.phi)
+
+    def do_relax(u):
+        return relax_state(lattice, options, u, phi, p, params)
+
+    def no_relax(u):
+        return u, no_relaxation()
+
+    u_new, info = lax.cond(flip, do_relax, no_relax, u)
+    finite = finite & jnp.all(jnp.isfinite(u_new))
+    n_events = state.n_events + flip.astype(state.n_events.dtype)
+    obs: Observables = observables(lattice, phi)
+
+    reason = jnp.array(_R["running"])
+    reason = jnp.where(active & has_wet & ~any_u & (k >= stops.p_max_index), _R["p_max"], reason)
+    reason = jnp.where(flip & (n_events >= stops.max_events), _R["max_events"], reason)
+    reason = jnp.where(
+        flip & (obs.dry_fraction >= stops.stop_dry_fraction),
+        _R["stop_dry_fraction"],
+        reason,
+    )
+    reason = jnp.where(flip & (obs.X_max >= stops.stop_depth), _R["stop_depth"], reason)
+    reason = jnp.where(active & ~jnp.any(phi < 0.5), _R["all_dry"], reason)
+    reason = jnp.where(active & ~finite, _R["nonfinite"], reason)
+    reason = jnp.where(active, reason, state.reason)
+    done = state.done | (reason != _R["running"])
+
+    new_state = InvasionState(
+        u=jnp.where(active, u_new, state.u),
+        phi=phi,
+        p_index=jnp.where(active, k, state.p_index),
+        n_events=n_events,
+        done=done,
+        reason=reason,
+    )
+    record = StepRecord(
+        flipped=flip,
+        p_index=k,
+        p=p,
+        cell=cell,
+        dry=new_val.astype(jnp.int8),
+        margin=margin,
+        iterations=info.iterations,
+        grad_evals=info.grad_evals,
+        grad_norm=info.grad_norm,
+        converged=info.converged,
+        p_steps=n_ps,
+        p_step_grad_evals=nge_ps,
+        p_steps_converged=conv_ps,
+        dry_fraction=obs.dry_fraction,
+        X_max=obs.X_max,
+        X_0=obs.X_0,
+        X_1=obs.X_1,
+        finite=finite,
+        done=done,
+        reason=reason,
+    )
+    return new_state, record
+
+
+SEED_AXIS = "seeds"
+
+
+def seed_mesh(n_shards: int):
+    return jax.make_mesh((n_shards,), (SEED_AXIS,), devices=jax.local_devices()[:n_shards])
+
+
+def over_lanes(f, batched: bool, n_shards: int):
+    """vmap ``f(lane_a, lane_b, shared_c, shared_d)`` over its first two arguments, and with
+    ``n_shards > 1`` split the lanes over that many local devices with ``shard_map``: each
+    device vmaps its own block of lanes. Each block then runs its own while-loops, so a device
+    whose lanes converge early does not wait inside the step for the others, and the
+    projected-Newton ``pure_callback`` runs on the host thread of each device."""
+    if not batched:
+        return jax.jit(f)
+    f = jax.vmap(f, in_axes=(0, 0, None, None))
+    if n_shards == 1:
+        return jax.jit(f)
+    P = jax.sharding.PartitionSpec
+    mesh = seed_mesh(n_shards)
+    stepped = jax.jit(
+        jax.shard_map(
+            f,
+            mesh=mesh,
+            in_specs=(P(SEED_AXIS), P(SEED_AXIS), P(), P()),
+            out_specs=P(SEED_AXIS),
+            check_vma=False,
+        )
+    )
+    on_lanes = jax.sharding.NamedSharding(mesh, P(SEED_AXIS))
+    shared = jax.sharding.NamedSharding(mesh, P())
+
+    # shard_map wants its inputs laid out as its specs say; after the first call the state
+    # already is, and device_put is then a no-op.
+    def call(a, b, c, d):
+        a, b = jax.device_put((a, b), on_lanes)
+        c, d = jax.device_put((c, d), shared)
+        return stepped(a, b, c, d)
+
+    call.jitted = stepped
+    return call
+
+
+@functools.cache
+def compiled_advance(lattice, options: RelaxOptions, batched: bool, n_shards: int = 1):
+    """:func:`advance` compiled for one lattice and options, vmapped if ``batched`` and split
+    over ``n_shards`` devices (cached, so every Runner with these statics shares it)."""
+    return over_lanes(functools.partial(advance, lattice, options), batched, n_shards)
+
+
+@functools.cache
+def compiled_relax(lattice, options: RelaxOptions, batched: bool, n_shards: int = 1):
+    """:func:`relax_state` compiled as :func:`compiled_advance` is."""
+
+    def f(u, phi, p, params):
+        return relax_state(lattice, options, u, phi, p, params)
+
+    return over_lanes(f, batched, n_shards)
+
+
+@functools.cache
+def compiled_start_check(lattice):
+    """``(u (B, N, 2), phi (B, M), p, params) -> (max over lanes of max|dJ~/du|, u with the
+    clamped row set to 0)``, jitted: whether a start state is already an equilibrium."""
+
+    def check(u, phi, p, params):
+        def one(u, phi):
+            x = full_to_free(lattice, u)
+            g = jax.grad(
+                lambda x: mechanical_energy(lattice, free_to_full(lattice, x), phi, p, params)
+            )(x)
+            return jnp.max(jnp.abs(g)), free_to_full(lattice, x)
+
+        gn, u = jax.vmap(one)(u, phi)
+        return jnp.max(gn), u
+
+    return jax.jit(check)
+
+
+def seed_shards(n_lanes: int, shard: bool | None = None) -> int:
+    """How many local devices :func:`simulate_batch` splits ``n_lanes`` lanes over.
+
+    ``shard=None`` (default) uses every local device when there are several and one otherwise;
+    ``False`` forces one device (plain vmap); ``True`` asks for all local devices. Never more
+    devices than lanes. Lanes are padded to a multiple of the device count with idle copies.
+    """
+    if shard is not None and not isinstance(shard, bool):
+        raise ValueError(f"shard must be None, True or False, got {shard!r}")
+    n_dev = jax.local_device_count()
+    if shard is False or n_dev == 1:
+        return 1
+    return max(1, min(n_dev, int(n_lanes)))
+
+
+def initial_state(lattice, gamma, params, p_index, *, start="onset", phi=None):
+    """The state at grid index ``p_index`` before any event: the all-wet uniaxial state of
+    eq. (Ua) (``start="onset"``) or the undeformed lattice (``start="zero"``), with the dry
+    cells of ``phi`` (``(M,)`` 0/1 mask, default all wet; only with ``start="zero"``)."""
+    p = p_index * params.dp
+    if start == "onset":
+        u = analytic.uniaxial_displacement(lattice, p, params.K, params.G, params.nu)
+    else:
+        u = jnp.zeros((lattice.num_vertices, 2))
+    return InvasionState(
+        u=u,
+        phi=jnp.zeros(lattice.num_cells) if phi is None else jnp.asarray(phi, dtype=jnp.float64),
+        p_index=jnp.asarray(p_index, dtype=jnp.int64),
+        n_events=jnp.array(0, dtype=jnp.int64),
+        done=jnp.array(False),
+        reason=jnp.array(_R["running"]),
+    )

@@ -1,0 +1,149 @@
+"""Every solver of the registry honours one contract, through relax, simulate and simulate_batch.
+
+Three regimes on small lattices (crack-like, IP-like, shear band), each relaxed after one
+surface flip. For every solver name: the public ``relax`` (its own jit) and the traced
+``relax_free`` under an outer ``jit`` + ``vmap`` over the three cases agree; each RelaxInfo is
+consistent (int64 counters, ``converged`` exactly when ``grad_norm <= gtol`` and the state is
+finite, ``grad_norm`` equal to the max-norm of the returned state's gradient); a converged
+result lies below the warm start in J~; and the same name runs a whole (short) simulation and a
+two-lane simulate_batch whose lanes equal single runs.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxcrack as jc
+from jaxcrack import analytic
+from jaxcrack.mechanics import free_to_full, full_to_free, mechanical_energy
+from jaxcrack.relaxation import relax_free
+from jaxcrack.solvers import KEEPS_CONVERGED_START, REGISTRY
+
+LAT = jc.TriangularLattice(6, 6)
+# (K, G, dgamma): crack-like (Gamma small), IP-like, shear band (K = G, DESIGN.md section 3).
+CASES = {"crack": (1e5, 2e4, 1e-3), "ip": (1e4, 1e3, 1e-2), "shear": (1e3, 1e3, 1e-3)}
+GTOL = 1e-9
+MAXITER = 3000
+LIBRARY = ("jaxopt-lbfgs", "jaxopt-ncg", "optax-lbfgs")
+
+
+def _flip_states():
+    """Per case: warm start u0 (the uniaxial state just above onset), phi with one surface
+    cell dried, p, and Params."""
+    out = []
+    for K, G, dg in CASES.values():
+        prm = jc.Params(K, G, dg)
+        p = float(analytic.onset_pressure(K, G, dg)) + 2 * float(prm.dp)
+        u0 = analytic.uniaxial_displacement(LAT, p, K, G)
+        phi = jnp.zeros(LAT.num_cells).at[2].set(1.0)
+        out.append((u0, phi, jnp.asarray(p), prm))
+    return out
+
+
+STATES = _flip_states()
+
+
+def test_registry_lists_every_solver_name():
+    assert tuple(REGISTRY) == jc.SOLVERS
+
+
+def _check_info(info, u, phi, p, prm, u0):
+    assert info.iterations.dtype == jnp.int64 and info.grad_evals.dtype == jnp.int64
+    assert info.grad_norm.dtype == jnp.float64 and info.converged.dtype == jnp.bool_
+    assert int(info.grad_evals) >= 1 and int(info.iterations) >= 0
+    g = jax.grad(lambda x: mechanical_energy(LAT, free_to_full(LAT, x), phi, p, prm))(
+        full_to_free(LAT, u)
+    )
+    gn = float(jnp.max(jnp.abs(g)))
+    # The reported norm is the state's own (library adapters recompute it; ours carry it).
+    assert np.isclose(float(info.grad_norm), gn, rtol=1e-6, atol=1e-14)
+    finite = bool(jnp.all(jnp.isfinite(u)))
+    assert bool(info.converged) == (float(info.grad_norm) <= GTOL and finite)
+    if bool(info.converged):
+        assert float(mechanical_energy(LAT, u, phi, p, prm)) < float(
+            mechanical_energy(LAT, u0, phi, p, prm)
+        )
+
+
+@pytest.mark.parametrize("solver", jc.SOLVERS)
+def test_relax_contract_jit_vmap_equals_loop(solver):
+    opts = jc.RelaxOptions(solver, GTOL, MAXITER)
+    loop = [
+        jc.relax(LAT, u0, phi, p, prm, solver=solver, gtol=GTOL, maxiter=MAXITER)
+        for u0, phi, p, prm in STATES
+    ]
+    for (u0, phi, p, prm), (u, info) in zip(STATES, loop, strict=True):
+        _check_info(info, u, phi, p, prm, u0)
+    # Which regimes each solver converges in is measured in docs/benchmarks.md; the contract
+    # only asks that it says so; the default and its first stage converge in all three.
+    if solver in ("auto", "plbfgs"):
+        assert all(bool(info.converged) for _, info in loop), solver
+
+    stack = jax.tree.map(lambda *xs: jnp.stack(xs), *STATES)
+
+    @jax.jit
+    @jax.vmap
+    def batched(u0, phi, p, prm):
+        x, info = relax_free(LAT, full_to_free(LAT, u0), phi, p, prm, opts)
+        return free_to_full(LAT, x), info
+
+    # A converged state given back as the warm start: the solvers the driver trusts to keep it
+    # (KEEPS_CONVERGED_START, used to skip the start relaxation) return it unchanged.
+    for (_, phi, p, prm), (u, info) in zip(STATES, loop, strict=True):
+        if solver in KEEPS_CONVERGED_START and bool(info.converged):
+            u2, info2 = jc.relax(LAT, u, phi, p, prm, solver=solver, gtol=GTOL, maxiter=MAXITER)
+            assert int(info2.iterations) == 0 and np.array_equal(np.asarray(u2), np.asarray(u))
+
+    ub, ib = batched(*stack)
+    for k, (u, info) in enumerate(loop):
+        assert bool(ib.converged[k]) == bool(info.converged)
+        if bool(info.converged):
+            # vmap runs every lane for as long as the slowest one; a converged lane is frozen
+            # by the while-loop masks, so it ends where the single run ended (the library
+            # solvers' batched arithmetic rounds differently, so only to within ~gtol / k).
+            np.testing.assert_allclose(np.asarray(ub[k]), np.asarray(u), rtol=0, atol=1e-9)
+            if solver not in LIBRARY:  # ours follow the same path to the last bit
+                assert int(ib.iterations[k]) == int(info.iterations)
+
+
+@pytest.mark.parametrize("solver", jc.SOLVERS)
+def test_every_solver_runs_through_simulate_and_simulate_batch(solver):
+    K, G, dg = CASES["ip"]
+    prm = jc.Params(K, G, dg)
+    lat = jc.TriangularLattice(5, 5)
+    gammas = np.stack([np.asarray(jc.random_gamma(s, lat, dg)) for s in (0, 1)])
+    kw = dict(max_events=3, solver=solver, progress=False)
+    batch = jc.simulate_batch(lat, gammas, prm, **kw)
+    for b in range(2):
+        single = jc.simulate(lat, gammas[b], prm, **kw)
+        assert single.n_events == 3 and single.solver == solver
+        if not (single.all_converged and batch[b].all_converged):
+            continue
+        # Lanes start at the earliest lane's onset; a later-starting lane steps up to its own.
+        assert np.array_equal(batch[b].events.cell, single.events.cell), (solver, b)
+        assert np.array_equal(batch[b].events.p_index, single.events.p_index), (solver, b)
+        np.testing.assert_allclose(batch[b].events.margin, single.events.margin, atol=1e-10)
+
+
+def test_tunables_are_fields_of_the_compile_key():
+    """A tunable of the traced code is a RelaxOptions field: changing it compiles anew and takes
+    effect (the module globals it replaced were read once at trace time and then ignored)."""
+    from jaxcrack.relaxation import _relax_jit
+
+    u0, phi, p, prm = STATES[2]  # shear band: plbfgs alone needs more than 3 iterations
+    base = jc.RelaxOptions("auto", GTOL, MAXITER)
+    u_a, info_a = jc.relax(LAT, u0, phi, p, prm, options=base)
+    n = _relax_jit._cache_size()
+    u_b, info_b = jc.relax(LAT, u0, phi, p, prm, options=base.replace(auto_switch=3))
+    assert _relax_jit._cache_size() == n + 1
+    assert bool(info_a.converged) and bool(info_b.converged)
+    # Stage 1 stopped after 3 iterations and Newton took over: another path to the minimum.
+    assert int(info_b.iterations) != int(info_a.iterations)
+    # Same options again: no new compilation.
+    jc.relax(LAT, u0, phi, p, prm, options=jc.RelaxOptions("auto", GTOL, MAXITER, auto_switch=3))
+    assert _relax_jit._cache_size() == n + 1
+    with pytest.raises(ValueError, match="auto_switch"):
+        jc.RelaxOptions(auto_switch=0)
+    with pytest.raises(ValueError, match="solver must be one of"):
+        jc.RelaxOptions("bfgs")
