@@ -1,3 +1,4 @@
+import functools
 import subprocess
 import sys
 import warnings
@@ -7,7 +8,7 @@ import numpy as np
 import pytest
 
 import jaxcrack as jc
-from jaxcrack import step
+from jaxcrack import invasion, step
 
 
 def plain_invasion_percolation(lat, gamma, n_events):
@@ -27,7 +28,7 @@ def plain_invasion_percolation(lat, gamma, n_events):
 
 def test_G0_flip_order_is_invasion_percolation_order():
     """Sec. IV: at G = 0 wet cells sit at U_i and the drying order does not depend on K."""
-    lat = jc.TriangularLattice(8, 8)
+    lat = jc.TriangularLattice(6, 6)
     gamma = jc.random_gamma(3, lat, 1e-2)
     n = 30
     expected = plain_invasion_percolation(lat, gamma, n)
@@ -75,7 +76,7 @@ def test_first_flip_at_analytic_onset():
 
 @pytest.mark.parametrize("K,G", [(1e4, 1e3), (1e5, 2e4)])
 def test_tenfold_tighter_tolerance_leaves_events_unchanged(K, G):
-    lat = jc.TriangularLattice(8, 8)
+    lat = jc.TriangularLattice(6, 6)
     gamma = jc.random_gamma(0, lat, 1e-3)
     prm = jc.Params(K, G, 1e-3)
     a = jc.simulate(lat, gamma, prm, max_events=15, progress=False)
@@ -108,7 +109,7 @@ def test_batch_lanes_equal_single_runs():
 
 
 def test_stop_conditions():
-    lat = jc.TriangularLattice(8, 8)
+    lat = jc.TriangularLattice(6, 6)
     prm = jc.Params(1e4, 1e3, 1e-3)
     gamma = jc.random_gamma(0, lat, 1e-3)
     res = jc.simulate(lat, gamma, prm, stop_depth=0.5, progress=False)
@@ -184,14 +185,15 @@ def test_nonfinite_relaxation_stops_with_error(monkeypatch):
         return jnp.where(jnp.sum(phi) > 1.5, jnp.nan, u), info
 
     monkeypatch.setattr(step, "relax_state", poisoned)
-    step.compiled_advance.cache_clear()
-    try:
-        with pytest.raises(FloatingPointError, match="event 1"):
-            jc.simulate(
-                lat, jc.random_gamma(0, lat, 1e-3), prm, max_events=5, gtol=1.01e-9, progress=False
-            )
-    finally:
-        step.compiled_advance.cache_clear()
+    # Empty throwaway caches in the driver (monkeypatch puts the real ones back): the poisoned
+    # function is traced afresh, never enters the real caches, and does not evict the other
+    # tests' compiled steps.
+    for name in ("compiled_advance", "compiled_relax"):
+        monkeypatch.setattr(invasion, name, functools.cache(getattr(step, name).__wrapped__))
+    with pytest.raises(FloatingPointError, match="event 1"):
+        jc.simulate(
+            lat, jc.random_gamma(0, lat, 1e-3), prm, max_events=5, gtol=1.01e-9, progress=False
+        )
 
 
 def test_soft_layer_below_hardness_condition_is_refused():

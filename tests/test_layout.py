@@ -16,7 +16,7 @@ LAYERS = [
     # physics: disorder, energy, closed forms, observables, preconditioner, flip rule
     ["disorder", "mechanics", "analytic", "observables", "precond", "flip_rule"],
     # the solver contract, line searches and minimisers
-    ["contract", "linesearch", "lbfgs", "newton", "adapters"],
+    ["contract", "linesearch", "lbfgs", "newton", "blockchol", "adapters"],
     # the registry, implicit differentiation, relax
     ["solvers", "implicit", "relaxation"],
     # the jitted step, results, initial conditions

@@ -29,7 +29,9 @@ RUN = [
 
 
 def cli_env(tmp_path_factory, **extra):
-    cache = tmp_path_factory.getbasetemp() / "jax_cache"
+    cache = os.environ.get(
+        "JAX_COMPILATION_CACHE_DIR", tmp_path_factory.getbasetemp() / "jax_cache"
+    )
     env = dict(
         os.environ,
         MPLBACKEND="Agg",

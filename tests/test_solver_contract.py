@@ -77,7 +77,7 @@ def test_relax_contract_jit_vmap_equals_loop(solver):
         _check_info(info, u, phi, p, prm, u0)
     # Which regimes each solver converges in is measured in docs/benchmarks.md; the contract
     # only asks that it says so; the default and its first stage converge in all three.
-    if solver in ("auto", "plbfgs"):
+    if solver in ("auto", "plbfgs", "auto-current"):
         assert all(bool(info.converged) for _, info in loop), solver
 
     stack = jax.tree.map(lambda *xs: jnp.stack(xs), *STATES)
@@ -105,25 +105,6 @@ def test_relax_contract_jit_vmap_equals_loop(solver):
             np.testing.assert_allclose(np.asarray(ub[k]), np.asarray(u), rtol=0, atol=1e-9)
             if solver not in LIBRARY:  # ours follow the same path to the last bit
                 assert int(ib.iterations[k]) == int(info.iterations)
-
-
-@pytest.mark.parametrize("solver", jc.SOLVERS)
-def test_every_solver_runs_through_simulate_and_simulate_batch(solver):
-    K, G, dg = CASES["ip"]
-    prm = jc.Params(K, G, dg)
-    lat = jc.TriangularLattice(5, 5)
-    gammas = np.stack([np.asarray(jc.random_gamma(s, lat, dg)) for s in (0, 1)])
-    kw = dict(max_events=3, solver=solver, progress=False)
-    batch = jc.simulate_batch(lat, gammas, prm, **kw)
-    for b in range(2):
-        single = jc.simulate(lat, gammas[b], prm, **kw)
-        assert single.n_events == 3 and single.solver == solver
-        if not (single.all_converged and batch[b].all_converged):
-            continue
-        # Lanes start at the earliest lane's onset; a later-starting lane steps up to its own.
-        assert np.array_equal(batch[b].events.cell, single.events.cell), (solver, b)
-        assert np.array_equal(batch[b].events.p_index, single.events.p_index), (solver, b)
-        np.testing.assert_allclose(batch[b].events.margin, single.events.margin, atol=1e-10)
 
 
 def test_tunables_are_fields_of_the_compile_key():

@@ -218,6 +218,7 @@ class EventLog:
     """Append-only events.csv; one flushed line per flip."""
 
     def __init__(self, path: Path, dp: float, dgamma: float):
+        self.path = Path(path)
         self.fh = open(path, "a", newline="")
         self.w = csv.writer(self.fh, lineterminator="\n")
         self.dp, self.dgamma = dp, dgamma
@@ -225,8 +226,14 @@ class EventLog:
     def append(self, ev):
         r = ev.record
         col = {name: getattr(r, name) for name in r._fields}
-        self.w.writerow(csv_row(ev.index, col, self.dp, self.dgamma))
-        self.fh.flush()
+        try:
+            self.w.writerow(csv_row(ev.index, col, self.dp, self.dgamma))
+            self.fh.flush()
+        except OSError as exc:  # name the file (a full disk says only "No space left")
+            raise OSError(exc.errno, exc.strerror, str(self.path)) from exc
 
     def close(self):
-        self.fh.close()
+        try:
+            self.fh.close()
+        except OSError:  # the unflushed tail of a failed write; resume rewrites the log
+            pass

@@ -18,6 +18,7 @@ import datetime as _dt
 import json
 import math
 import os
+import re
 import signal
 import sys
 import time
@@ -177,7 +178,10 @@ def cmd_resume(args) -> int:
             expect[key] = None if v is NONE else v
     _setup_jax()
     from .rundir import check_expected, read_manifest
-    from .runloop import resume_dir
+    from .runloop import check_cadence, resume_dir
+
+    # The cadence is validated as `run` validates it, before anything else (0 is refused).
+    check_cadence(args.checkpoint_every, args.checkpoint_seconds, 2)
 
     path = Path(args.dir)
     m = read_manifest(path)
@@ -266,7 +270,7 @@ def cmd_info(args) -> int:
     s = run_summary(args.dir)
     if args.json:
         print(json.dumps(s, indent=2))
-        return 0
+        return 2 if s["problems"] else 0
     m = s["manifest"]
     p = m["params"]
     o = m["options"]
@@ -308,8 +312,11 @@ def cmd_info(args) -> int:
         )
     else:
         lines.append("last state     no valid checkpoint")
+    lines += [f"WARNING        {p}" for p in s["problems"]]
     print("\n".join(lines))
-    return 0
+    for p in s["problems"]:
+        print(f"jaxcrack info: warning: {p}", file=sys.stderr)
+    return 2 if s["problems"] else 0
 
 
 def cmd_demo(args) -> int:
@@ -384,6 +391,11 @@ def cmd_run_seeds(args) -> int:
             opts["nx"], opts["stop_depth"], opts["max_events"]
         )
     base = Path(opts["out"] or _default_out(opts["nx"], opts["ny"]))
+    if (base / MANIFEST).exists() or (base / ".lock").exists():
+        raise UsageError(
+            f"{base} is a run directory; --seeds writes one run directory per seed into "
+            f"{base}/seed-<s>/ and needs an --out that is not itself a run directory"
+        )
     rep = Reporter(quiet=args.quiet, progress=False)
     rep.log(f"jaxcrack run: {len(seeds)} seeds ({args.seeds}) -> {base}/seed-<s>")
     codes = {}
@@ -530,10 +542,29 @@ def cmd_summarize(args) -> int:
     return 0
 
 
+_NEGATIVE_NUMBER = re.compile(r"-(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?|-inf|-nan", re.IGNORECASE)
+
+
+def _join_negative_values(argv: list[str]) -> list[str]:
+    """``--dp -1e-6`` as ``--dp=-1e-6``: argparse takes a value that starts with '-' and is
+    not a plain decimal for an option, so the range check would never see it."""
+    out, i = [], 0
+    while i < len(argv):
+        a = argv[i]
+        nxt = argv[i + 1] if i + 1 < len(argv) else None
+        if a.startswith("--") and "=" not in a and nxt and _NEGATIVE_NUMBER.fullmatch(nxt):
+            out.append(f"{a}={nxt}")
+            i += 2
+        else:
+            out.append(a)
+            i += 1
+    return out
+
+
 def main(argv=None) -> int:
     """Entry point of the ``jaxcrack`` command; returns the exit code."""
     ap = build_parser()
-    args = ap.parse_args(argv)
+    args = ap.parse_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
     cmd = f"{PROG} {args.command}"
     handlers = {
         "run": cmd_run,
@@ -545,6 +576,7 @@ def main(argv=None) -> int:
         "summarize": cmd_summarize,
     }
     try:
+        _setup_jax()  # every command works in float64 (the sweep specs compute onset pressures)
         return handlers[args.command](args)
     except KeyboardInterrupt:
         print(
@@ -552,6 +584,13 @@ def main(argv=None) -> int:
             file=sys.stderr,
         )
         return 130
+    except BrokenPipeError:  # the reader of our output went away (`jaxcrack info D | head`)
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())  # no second error when Python flushes stdout
+        except (OSError, ValueError, AttributeError):
+            pass
+        return 128 + signal.SIGPIPE
     except ValueError as exc:  # invalid input (RunDirError is one)
         print(f"{cmd}: error: {exc}", file=sys.stderr)
         return 2

@@ -120,7 +120,12 @@ def run_callbacks(rep):
     :class:`Reporter`)."""
     from .runloop import Callbacks
 
+    def on_start(runner, manifest):
+        # the run's own dgamma for the (p-1)/dgamma of the log (a sweep runs many)
+        rep.dgamma = float(manifest["params"]["dgamma"])
+
     return Callbacks(
+        on_start=on_start,
         on_event=rep.on_event,
         on_snapshot=rep.on_snapshot,
         on_checkpoint=rep.on_checkpoint,

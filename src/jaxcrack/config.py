@@ -100,13 +100,21 @@ def load_config(file) -> dict:
         raise UsageError(f"config file {file} cannot be read: {exc.strerror}") from exc
     except tomllib.TOMLDecodeError as exc:
         raise UsageError(f"config file {file} is not valid TOML: {exc}") from exc
-    out = {}
+    except UnicodeDecodeError as exc:
+        raise UsageError(f"config file {file} is not UTF-8 text (TOML must be): {exc}") from None
+    out, spelled = {}, {}
     for k, v in raw.items():
         key = k.replace("-", "_")
         if key not in RUN_KEYS:
             raise UsageError(
                 f"config file {file}: unknown key {k!r}; known keys: {', '.join(RUN_KEYS)}"
             )
+        if key in spelled:
+            raise UsageError(
+                f"config file {file}: {spelled[key]!r} and {k!r} name the same setting; "
+                "give it once"
+            )
+        spelled[key] = k
         try:
             out[key] = config_value(key, v)
         except UsageError as exc:
@@ -144,10 +152,11 @@ def default_snapshot_every(nx: int, stop_depth, max_events) -> int:
 def model_inputs(opts):
     """Lattice, params, gamma and gamma source from merged options (ValueError on bad input)."""
     from .disorder import random_gamma
-    from .lattice import TriangularLattice
+    from .lattice import TriangularLattice, check_run_memory
     from .params import Params
     from .rundir import load_gamma_file
 
+    check_run_memory(opts["nx"], opts["ny"])  # before the lattice tables are allocated
     lattice = TriangularLattice(opts["nx"], opts["ny"])
     params = Params(opts["K"], opts["G"], opts["dgamma"], nu=opts["nu"], b=opts["b"], dp=opts["dp"])
     if opts.get("gamma_file"):

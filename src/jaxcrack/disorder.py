@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,16 +11,21 @@ import numpy as np
 from ._checks import check_range, is_concrete, require_x64
 from .lattice import TriangularLattice
 
-__all__ = ["random_gamma", "as_key", "check_gamma"]
+__all__ = ["random_gamma", "as_key", "check_gamma", "warn_gamma_range", "SEED_MAX"]
+
+SEED_MAX = 2**63 - 1  # the largest integer seed jax.random.key accepts (a C long)
 
 
 def as_key(seed_or_key):
     """A typed PRNG key from an integer seed or an existing key (typed or raw ``uint32[2]``)."""
+    require_x64()
     if isinstance(seed_or_key, (bool, np.bool_)):
         raise ValueError(f"seed must be an integer or a jax PRNG key, got {seed_or_key!r}")
     if isinstance(seed_or_key, (int, np.integer)):
-        if seed_or_key < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {seed_or_key}")
+        if not 0 <= seed_or_key <= SEED_MAX:
+            raise ValueError(
+                f"seed must be an integer in [0, 2**63 - 1 = {SEED_MAX}], got {seed_or_key}"
+            )
         return jax.random.key(int(seed_or_key))
     if isinstance(seed_or_key, jax.Array) and jnp.issubdtype(
         seed_or_key.dtype, jax.dtypes.prng_key
@@ -52,6 +59,7 @@ def random_gamma(seed_or_key, lattice: TriangularLattice, dgamma):
 
 def check_gamma(gamma, lattice: TriangularLattice, *, batched: bool = False):
     """Validate a user-given gamma array: shape ``(M,)`` (or ``(B, M)``), finite, positive."""
+    require_x64()
     arr = np.asarray(gamma, dtype=np.float64)
     want = "(B, M)" if batched else "(M,)"
     ok_ndim = arr.ndim == (2 if batched else 1)
@@ -64,3 +72,24 @@ def check_gamma(gamma, lattice: TriangularLattice, *, batched: bool = False):
     if np.any(arr <= 0):
         raise ValueError("gamma must be > 0 everywhere")
     return arr
+
+
+def warn_gamma_range(gamma, dgamma) -> bool:
+    """Warn (``RuntimeWarning``) when gamma leaves ``[1 - dgamma, 1 + dgamma]``, the range the
+    model's dgamma describes (the analytic onset pressure, the hardness condition and
+    ``(p-1)/dgamma`` assume it). Returns True when it did."""
+    require_x64()
+    arr = np.asarray(gamma, dtype=np.float64)
+    dg = float(dgamma)
+    lo, hi = float(arr.min()), float(arr.max())
+    tol = 1e-12
+    if lo >= 1.0 - dg - tol and hi <= 1.0 + dg + tol:
+        return False
+    warnings.warn(
+        f"gamma lies in [{lo:.6g}, {hi:.6g}], outside [1 - dgamma, 1 + dgamma] = "
+        f"[{1 - dg:.6g}, {1 + dg:.6g}]: the analytic onset pressure, the hardness condition "
+        "and (p-1)/dgamma describe uniform disorder inside that range",
+        RuntimeWarning,
+        stacklevel=2,
+    )
+    return True

@@ -19,7 +19,9 @@ never write one directory (:class:`RunDirError` otherwise).
 process kill itself with SIGKILL at the ``K``-th checkpoint write (:data:`crash_test`), ``STAGE``
 being ``write`` (half of the temporary file written), ``rename`` (temporary file complete, not
 renamed) or ``after`` (renamed, old checkpoints and run.json not yet updated; see
-:mod:`jaxcrack.runloop`).
+:mod:`jaxcrack.runloop`). ``_JAXCRACK_SLOW_START=SECONDS`` makes a new run sleep that long
+after it took its directory lock and before its start relaxation (:func:`slow_start_test`), so
+that tests can start a second process on the same directory within that window.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ import io as _io
 import json
 import os
 import signal
+import time
 import zipfile
 from pathlib import Path
 
@@ -51,6 +54,7 @@ __all__ = [
     "DirLock",
     "CrashTest",
     "crash_test",
+    "slow_start_test",
 ]
 
 
@@ -136,23 +140,40 @@ class CrashTest:
 crash_test = CrashTest()
 
 
+def slow_start_test() -> None:
+    """Test hook: sleep ``$_JAXCRACK_SLOW_START`` seconds (if set) at the start of a run."""
+    delay = os.environ.get("_JAXCRACK_SLOW_START", "")
+    if delay:
+        time.sleep(float(delay))
+
+
 def atomic_write(path: Path, data: bytes, *, crash: bool = False) -> None:
     """Write ``data`` to ``path``: temp file in the same folder, fsync, rename, fsync folder.
-    ``crash``: this write is a checkpoint write that :data:`crash_test` may interrupt."""
+    ``crash``: this write is a checkpoint write that :data:`crash_test` may interrupt. An
+    ``OSError`` (full disk, read-only folder) removes the temporary file and names ``path``."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        if crash and crash_test.stage == "write" and crash_test.count == crash_test.at:
-            fh.write(data[: len(data) // 2])
+    try:
+        with open(tmp, "wb") as fh:
+            if crash and crash_test.stage == "write" and crash_test.count == crash_test.at:
+                fh.write(data[: len(data) // 2])
+                fh.flush()
+                os.fsync(fh.fileno())
+                crash_test.maybe("write")
+            fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
-            crash_test.maybe("write")
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    if crash:
-        crash_test.maybe("rename")
-    os.replace(tmp, path)
+        if crash:
+            crash_test.maybe("rename")
+        os.replace(tmp, path)
+    except OSError as exc:
+        # A full disk or a read-only folder: drop the partial file (it would hold the space)
+        # and name the file the error is about.
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+        raise OSError(exc.errno, exc.strerror, str(path)) from exc
     fsync_dir(path.parent)
 
 
@@ -212,7 +233,12 @@ class DirLock:
             import fcntl
         except ImportError:  # pragma: no cover
             return
-        fh = open(path / ".lock", "a+")
+        try:
+            fh = open(path / ".lock", "a+")
+        except OSError as exc:
+            raise RunDirError(
+                f"cannot write to {path} ({exc.strerror or exc}); choose a writable directory"
+            ) from None
         try:
             fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:

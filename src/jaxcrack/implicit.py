@@ -188,6 +188,7 @@ def supported_dofs(lattice: TriangularLattice, u, params: Params):
     expanded cell with ``f~_e = 0``): ``J~`` does not depend on it to second order and the
     Hessian has zero rows and columns there. Both components of such a vertex get 0, all others 1.
     """
+    require_x64()
     u = jnp.asarray(u)
     if u.ndim == 1:
         u = free_to_full(lattice, u)
@@ -334,6 +335,7 @@ def implicit_displacements(
     ``u`` must be a minimum of ``J~`` at ``(phi, p, params)``; its own tangent is ignored. This
     is the hook for making :func:`jaxcrack.relax` differentiable.
     """
+    require_x64()
     lopts, reg = tangent_options(ridge, mask_unsupported, cg_rtol, cg_maxiter)
     x = lax.stop_gradient(full_to_free(lattice, as_f64(u)))
     x = implicit_state(lattice, lopts, x, as_f64(phi), as_f64(p), params64(params), reg)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import analytic
-from ._checks import check_range
+from ._checks import check_range, require_x64
 from .lattice import TriangularLattice
 
 __all__ = ["check_initial_phi", "initial_crack", "start_index"]
@@ -66,6 +66,7 @@ def initial_crack(lattice: TriangularLattice, depth: float, y0: float | None = N
     It keeps the cells whose centroid depth is below ``depth`` (lattice units,
     ``0 < depth <= H``). Pass it as ``initial_phi`` to :func:`simulate`.
     """
+    require_x64()
     check_range("depth", depth, 0.0, lattice.H, closed=(False, True))
     ny = lattice.ny
     y0 = ny / 2.0 if y0 is None else float(y0)
@@ -91,11 +92,14 @@ def start_index(lattice, gamma_b, params, start):
     gmin_all = np.min(gamma_b[:, lattice.top_cells], axis=1)
     drive = float(analytic.max_invasion_drive(K, G, nu))
     if np.any(drive < gmin_all):
+        g_need = float(np.max(gmin_all))
+        # eq. (hardness condition) with this gamma's smallest surface value in place of
+        # 1 - dgamma, so the bound agrees with the drive it is compared with
+        need = 2.0 * (1.0 + 1.0 / nu) ** nu * g_need
         raise ValueError(
             f"K + G = {K + G:g} is below the hardness condition for air invasion "
             f"(eq. hardness condition): p (1 + U_a(p)) never exceeds {drive:.6g} < min surface "
-            f"gamma {float(np.max(gmin_all)):.6g}, so air never invades. Need K + G >= about "
-            f"{float(analytic.hardness_threshold(float(params.dgamma), nu)):.6g}."
+            f"gamma {g_need:.6g}, so air never invades. Need K + G >= about {need:.6g}."
         )
     if start == "zero":
         return 0

@@ -21,14 +21,13 @@ import numpy as np
 
 from . import analytic
 from ._checks import is_concrete, require_x64
-from .disorder import check_gamma
+from .disorder import check_gamma, warn_gamma_range
 from .initial import check_initial_phi, start_index
-from .lattice import TriangularLattice
+from .lattice import TriangularLattice, check_run_memory
 from .options import RelaxOptions, RunOptions
 from .params import Params
 from .results import ResumePoint, SimulationResult, Snapshot, make_result, versions
 from .schema import COLUMNS, STOP_REASONS
-from .solvers import KEEPS_CONVERGED_START
 from .step import (
     InvasionState,
     StepRecord,
@@ -163,6 +162,7 @@ class Runner:
             )
         gamma_b = np.asarray(gamma) if batched else np.asarray(gamma)[None]
         validate_model(lattice, params)
+        check_run_memory(lattice.nx, lattice.ny)
         if resume is not None and batched:
             raise ValueError("resume is supported for single-lane runs only (batched=False)")
         self.lattice = lattice
@@ -234,11 +234,12 @@ class Runner:
 
     def _polish_start(self, state, p):
         """Relax the start state. The analytic uniaxial state is exact (max|grad| ~ 1e-14) when
-        ``b |U_a| > 1``, and so is the undeformed lattice at ``p = 0``; a solver that returns
-        an equilibrium unchanged (:data:`~jaxcrack.solvers.KEEPS_CONVERGED_START`) would then
-        give the same state back, so its relaxation is not compiled at all."""
+        ``b |U_a| > 1``, and so is the undeformed lattice at ``p = 0``: such a start is kept as
+        it is, and its relaxation is not even compiled. For the solvers of
+        :data:`~jaxcrack.solvers.KEEPS_CONVERGED_START` this is bitwise what relaxing it gives;
+        jaxopt's loops would still take steps within the tolerance."""
         lattice, opts = self.lattice, self.relax_options
-        if opts.solver in KEEPS_CONVERGED_START and self.n_shards == 1:
+        if self.n_shards == 1:
             gn, u = compiled_start_check(lattice)(state.u, state.phi, p, self.params)
             if float(gn) <= opts.gtol:
                 return u
@@ -516,6 +517,8 @@ def simulate(
         snapshot_every, on_nonconvergence, start,
     )  # fmt: skip
     g = check_gamma(gamma, lattice) if isinstance(lattice, TriangularLattice) else gamma
+    if isinstance(params, Params) and is_concrete(params):
+        warn_gamma_range(g, params.dgamma)
     return _run(
         lattice,
         np.asarray(g)[None],
@@ -569,6 +572,8 @@ def simulate_batch(
         if isinstance(lattice, TriangularLattice)
         else gammas
     )
+    if isinstance(params, Params) and is_concrete(params):
+        warn_gamma_range(g, params.dgamma)
     return _run(
         lattice,
         np.asarray(g),

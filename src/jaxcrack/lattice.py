@@ -18,14 +18,50 @@ argument of ``jax.jit``; the index tables enter compiled programs as constants.
 from __future__ import annotations
 
 import math
+import os
 from functools import cached_property
 
 import numpy as np
 
-__all__ = ["TriangularLattice", "CELL_AREA"]
+__all__ = ["TriangularLattice", "CELL_AREA", "run_memory_estimate", "check_run_memory"]
 
 CELL_AREA = math.sqrt(3.0) / 4.0
 _ROW = math.sqrt(3.0) / 2.0
+
+
+# Host memory of a run on the CPU backend, measured with `jaxcrack run --max-events 1` on
+# 2000x8 .. 32000x8 lattices (peak RSS 0.82, 1.25, 3.31 GB): about 5.4 KiB per cell over a
+# fixed 0.7 GiB (jax, the compiled step). The lattice tables alone are about 0.8 KiB per cell.
+_BYTES_PER_CELL = 5.5 * 1024
+_BYTES_FIXED = 0.7 * 1024**3
+
+
+def run_memory_estimate(nx: int, ny: int) -> int:
+    """Bytes of host memory a run on an ``nx x ny`` lattice needs (CPU backend, rough)."""
+    return int(_BYTES_FIXED + _BYTES_PER_CELL * 2 * int(ny) * (int(nx) - 1))
+
+
+def _physical_memory() -> int | None:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # pragma: no cover - no sysconf
+        return None
+
+
+def check_run_memory(nx, ny, limit: int | None = None) -> None:
+    """``ValueError`` with the estimate and the limit when a run on an ``nx x ny`` lattice would
+    need more memory than this machine has (``limit``: bytes, default its physical memory),
+    before anything is allocated."""
+    nx, ny = _check_size("nx", nx), _check_size("ny", ny)
+    limit = _physical_memory() if limit is None else int(limit)
+    need = run_memory_estimate(nx, ny)
+    if limit is not None and need > limit:
+        raise ValueError(
+            f"a {nx} x {ny} lattice ({2 * ny * (nx - 1)} cells) needs about "
+            f"{need / 1024**3:.1f} GiB of memory (about {_BYTES_PER_CELL / 1024:.1f} KiB per "
+            f"cell), more than the {limit / 1024**3:.1f} GiB of this machine; use a smaller "
+            "lattice"
+        )
 
 
 def _check_size(name: str, value) -> int:

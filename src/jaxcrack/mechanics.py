@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.custom_derivatives import SymbolicZero
 
+from ._checks import require_x64
 from .lattice import TriangularLattice
 from .params import Params
 
@@ -58,6 +59,7 @@ def smoothed_g(x, nu: float, b: float):
       x: volumetric strain ``tr U`` (any shape).
       nu, b: static Python floats.
     """
+    require_x64()
     # One implementation of the branches; the unused slope is dead code under jit.
     return _g_and_slope(x, nu, b)[0]
 
@@ -70,18 +72,21 @@ def displacement_gradient(lattice: TriangularLattice, u):
     Returns:
       ``(M, 2, 2)``.
     """
+    require_x64()
     uc = u[jnp.asarray(lattice.cells)]  # (M, 3, 2)
     return jnp.einsum("mai,mab->mib", uc, jnp.asarray(lattice.shape_gradients))
 
 
 def strain(lattice: TriangularLattice, u):
     """Linear strain ``U_m = (D + D^T)/2`` of each cell: ``(M, 2, 2)`` from ``u`` ``(N, 2)``."""
+    require_x64()
     D = displacement_gradient(lattice, u)
     return 0.5 * (D + jnp.swapaxes(D, -1, -2))
 
 
 def strain_invariants(lattice: TriangularLattice, u):
     """``(tr U, |U - tr U/2 I|^2)`` per cell, each ``(M,)``."""
+    require_x64()
     D = displacement_gradient(lattice, u)
     dxx, dxy, dyx, dyy = D[:, 0, 0], D[:, 0, 1], D[:, 1, 0], D[:, 1, 1]
     tr = dxx + dyy
@@ -92,11 +97,13 @@ def strain_invariants(lattice: TriangularLattice, u):
 
 def volumetric_strain(lattice: TriangularLattice, u):
     """``tr U_m`` per cell, ``(M,)``."""
+    require_x64()
     return strain_invariants(lattice, u)[0]
 
 
 def elastic_density(tr, dev2, K, G, nu: float, b: float):
     """``f~_e = g(tr U) [K/2 (tr U)^2 + G |U - tr U/2 I|^2]``, eq. (fe)."""
+    require_x64()
     return smoothed_g(tr, nu, b) * (0.5 * K * tr**2 + G * dev2)
 
 
@@ -121,6 +128,7 @@ def mechanical_energy(lattice: TriangularLattice, u, phi, p, params: Params):
     (tests/test_energy.py: 1e-13 relative for value and gradient, 1e-12 for second
     derivatives).
     """
+    require_x64()
     u = jnp.where(jnp.asarray(lattice.fixed_vertices)[:, None], 0.0, u)
     dt = u.dtype
     phi = jnp.asarray(phi)
@@ -309,10 +317,19 @@ def mechanical_energy_autodiff(lattice: TriangularLattice, u, phi, p, params: Pa
 
     The implementation before the custom JVP; tests and scripts/bench_energy.py compare with it.
     """
+    require_x64()
     u = jnp.where(jnp.asarray(lattice.fixed_vertices)[:, None], 0.0, u)
     tr, dev2 = strain_invariants(lattice, u)
     fe = elastic_density(tr, dev2, params.K, params.G, params.nu, params.b)
     return lattice.dV * jnp.sum(fe + p * tr * (1.0 - phi))
+
+
+def _check_shape(name, x, shapes) -> None:
+    """``ValueError`` unless ``x`` has one of ``shapes`` (shapes are static, also when traced)."""
+    shape = tuple(jnp.shape(x))
+    if shape not in shapes:
+        want = " or ".join(str(s) for s in shapes)
+        raise ValueError(f"{name} must have shape {want}, got {shape}")
 
 
 def energy(lattice: TriangularLattice, u, phi, p, gamma, params: Params):
@@ -330,6 +347,10 @@ def energy(lattice: TriangularLattice, u, phi, p, gamma, params: Params):
     Returns:
       scalar ``J~`` in units of ``v_w p_gamma``.
     """
+    require_x64()
+    _check_shape("u", u, [(lattice.num_vertices, 2)])
+    _check_shape("phi", phi, [(lattice.num_cells,)])
+    _check_shape("gamma", gamma, [(lattice.num_cells,), ()])
     phi = jnp.asarray(phi, dtype=jnp.float64)
     const = lattice.dV * jnp.sum(gamma * phi + p * (1.0 - phi))
     return mechanical_energy(lattice, u, phi, p, params) + const
@@ -340,6 +361,7 @@ def margins(lattice: TriangularLattice, u, p, gamma):
 
     A wet cell is unstable for ``s_m >= 0``, a dry one for ``s_m < 0``.
     """
+    require_x64()
     u = jnp.where(jnp.asarray(lattice.fixed_vertices)[:, None], 0.0, u)
     return p * (1.0 + volumetric_strain(lattice, u)) - gamma
 
@@ -349,10 +371,12 @@ def free_to_full(lattice: TriangularLattice, x):
 
     Free vertices are the first ``(nx-1)*ny`` in vertex order, so this is a concatenation.
     """
+    require_x64()
     uf = x.reshape(lattice.num_free_vertices, 2)
     return jnp.concatenate([uf, jnp.zeros((lattice.ny, 2), uf.dtype)], axis=0)
 
 
 def full_to_free(lattice: TriangularLattice, u):
     """``(N, 2)`` displacements to the free-vertex vector ``(2 N_free,)``."""
+    require_x64()
     return u[: lattice.num_free_vertices].reshape(-1)

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcrack._checks import check_positive
+from jaxcrack._checks import check_positive, require_x64
 from jaxcrack.lattice import TriangularLattice
 
 __all__ = [
@@ -89,6 +89,7 @@ def dry_fraction(phi) -> jax.Array:
     Returns:
       ``(...,)`` float, dimensionless, in ``[0, 1]``.
     """
+    require_x64()
     return jnp.mean(_mask(phi), axis=-1)
 
 
@@ -103,6 +104,7 @@ def max_depth(lattice: TriangularLattice, phi) -> jax.Array:
       ``(...,)`` float, dimensionless, in ``[0, 1)``; ``0`` when no cell is dry. Centroid depths
       are used, so a single dry top cell gives ``(sqrt(3)/6) / H``, not 0.
     """
+    require_x64()
     x = jnp.asarray(_depths(lattice))
     dry = jnp.asarray(phi) > 0
     # Every centroid depth is > 0, so 0 is a safe "nothing dry" value for the max.
@@ -130,6 +132,7 @@ def depth_moments(lattice: TriangularLattice, phi, weighted: bool = True):
       ``(X_0, X_1)``, each ``(...,)`` float; units length and length^2 (cell edge = 1) when
       weighted.
     """
+    require_x64()
     x = jnp.asarray(_depths(lattice))
     phi = _mask(phi)
     w = lattice.dV if weighted else 1.0
@@ -143,6 +146,7 @@ def depth_moments_unweighted(lattice: TriangularLattice, phi):
 
     Equal to :func:`depth_moments` divided by ``dV = sqrt(3)/4``. Shapes as there.
     """
+    require_x64()
     return depth_moments(lattice, phi, weighted=False)
 
 
@@ -159,6 +163,7 @@ def delta_x(X0, X1) -> jax.Array:
     Returns:
       float array, units of length.
     """
+    require_x64()
     X0 = jnp.asarray(X0)
     X1 = jnp.asarray(X1)
     return jnp.sqrt(jnp.maximum(2.0 * X1 - X0 * X0, 0.0))
@@ -174,6 +179,7 @@ def observables(lattice: TriangularLattice, phi) -> Observables:
     Returns:
       :class:`Observables` ``(dry_fraction, X_max, X_0, X_1)``.
     """
+    require_x64()
     X0, X1 = depth_moments(lattice, phi)
     return Observables(dry_fraction(phi), max_depth(lattice, phi), X0, X1)
 
@@ -197,6 +203,7 @@ def alpha_prime(X0, DX, x0_max: float = 1.0):
     Raises:
       ValueError: shapes differ, ``x0_max <= 0``, or fewer than 2 usable points.
     """
+    require_x64()
     X0 = np.asarray(X0, dtype=np.float64).ravel()
     DX = np.asarray(DX, dtype=np.float64).ravel()
     if X0.shape != DX.shape:
@@ -275,6 +282,7 @@ def directed_predecessors(lattice: TriangularLattice):
       ``(pred, top)``: ``pred`` ``(M, P)`` int NumPy array (read-only), the possible previous cells
       of each cell, padded with ``M``; ``top`` ``(M,)`` bool, the admissible first cells.
     """
+    require_x64()
     pred, top, _ = _path_tables(lattice)
     return pred, top
 
@@ -322,6 +330,7 @@ def min_path_sums(lattice: TriangularLattice, gamma) -> jax.Array:
     Returns:
       ``(2 (nx-1),)`` float, ``S(L)`` for ``L = 1 .. 2 (nx-1)``.
     """
+    require_x64()
     best, _ = _dp(lattice, gamma)
     return jnp.min(best, axis=-1)
 
@@ -342,6 +351,7 @@ def c_of_L(lattice: TriangularLattice, gamma, dgamma) -> jax.Array:
     Returns:
       ``(2 (nx-1),)`` float, dimensionless, for ``L = 1 .. 2 (nx-1)``.
     """
+    require_x64()
     check_positive("dgamma", dgamma)
     S = min_path_sums(lattice, gamma)
     L = jnp.arange(1, S.shape[-1] + 1, dtype=S.dtype)
@@ -361,6 +371,7 @@ def min_path(lattice: TriangularLattice, gamma, L: int) -> np.ndarray:
     Returns:
       ``(L,)`` int array of cell indices, from the top-surface cell downwards.
     """
+    require_x64()
     pred, _, Lmax = _path_tables(lattice)
     if isinstance(L, bool) or not isinstance(L, (int, np.integer)) or not 1 <= L <= Lmax:
         raise ValueError(f"L must be an integer in [1, {Lmax}], got {L!r}")

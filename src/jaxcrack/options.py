@@ -39,6 +39,7 @@ SOLVERS = (
     "newton-tr",
     "plbfgs-strip",
     "plbfgs-restart",
+    "auto-current",
     "lbfgs",
     "jaxopt-lbfgs",
     "jaxopt-ncg",
@@ -74,7 +75,9 @@ class RelaxOptions:
     hands over to Newton. descent_line_search: the in-house L-BFGS line search also tests the
     energy decrease (Armijo); ``False`` restores the derivative-only search (scripts/
     s3_diagnosis.py compares them). armijo_ftol: the Armijo slack relative to ``1 + |J~|``,
-    about 1000x the rounding error of ``J~`` at 40x40.
+    about 1000x the rounding error of ``J~`` at 40x40. stiffness_ridge: ``"auto-current"``'s
+    ridge, relative to the largest diagonal entry of the current stiffness (it makes the
+    zero-stiffness directions of expanded dry cells invertible).
     """
 
     solver: str = "auto"
@@ -83,6 +86,7 @@ class RelaxOptions:
     auto_switch: int = 1000
     descent_line_search: bool = True
     armijo_ftol: float = 1e-11
+    stiffness_ridge: float = 1e-8
 
     def __post_init__(self):
         if self.solver not in SOLVERS:
@@ -103,6 +107,8 @@ class RelaxOptions:
             )
         check_positive("armijo_ftol", self.armijo_ftol, strict=False)
         object.__setattr__(self, "armijo_ftol", float(self.armijo_ftol))
+        check_positive("stiffness_ridge", self.stiffness_ridge)
+        object.__setattr__(self, "stiffness_ridge", float(self.stiffness_ridge))
 
     @property
     def iteration_cap(self) -> int:

@@ -6,6 +6,7 @@ import warnings
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._checks import check_positive, check_range, is_concrete
 
@@ -13,6 +14,16 @@ __all__ = ["Params", "DEFAULT_B", "DP_PER_DGAMMA"]
 
 DEFAULT_B = 1.0e4
 DP_PER_DGAMMA = 1.0 / 500.0
+
+
+def _check_number(name, x) -> None:
+    """``ValueError`` for a boolean or a string where a number is wanted (NumPy would read
+    ``True`` as 1 and ``"1e4"`` as 10000)."""
+    if x is None or isinstance(x, jax.core.Tracer):
+        return
+    kind = getattr(np.asarray(x), "dtype", None)
+    if isinstance(x, (bool, str, bytes)) or (kind is not None and kind.kind in "bSUO"):
+        raise ValueError(f"{name} must be a number, got {x!r}")
 
 
 @jax.tree_util.register_pytree_node_class
@@ -38,6 +49,8 @@ class Params:
     __slots__ = ("K", "G", "dgamma", "dp", "nu", "b")
 
     def __init__(self, K, G, dgamma, nu: float = 2.0, b: float = DEFAULT_B, dp=None):
+        for name, x in (("K", K), ("G", G), ("dgamma", dgamma), ("nu", nu), ("b", b), ("dp", dp)):
+            _check_number(name, x)
         check_positive("K", K)
         check_positive("G", G, strict=False)
         check_range("dgamma", dgamma, 0.0, 1.0)
@@ -53,6 +66,13 @@ class Params:
             warnings.warn(
                 f"2G > nu(nu+1)K (G={G!r}, K={K!r}, nu={nu}): the isotropic compressed state has "
                 "a negative Poisson ratio (Appendix B of the paper)",
+                stacklevel=2,
+            )
+        if is_concrete((dp, dgamma)) and np.any(np.asarray(dp) > np.asarray(dgamma)):
+            warnings.warn(
+                f"dp = {dp!r} exceeds dgamma = {dgamma!r}: the pressure grid p_n = n dp steps "
+                "over the disorder range [1 - dgamma, 1 + dgamma] in one or two steps, so flips "
+                "are lumped or missed (default dp = dgamma/500)",
                 stacklevel=2,
             )
         self.K, self.G, self.dgamma, self.dp = K, G, dgamma, dp

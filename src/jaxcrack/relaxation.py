@@ -17,9 +17,10 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
-from ._checks import require_x64
+from ._checks import check_range, require_x64
 from .contract import Problem, RelaxInfo
 from .implicit import implicit_displacements
 from .lattice import TriangularLattice
@@ -97,6 +98,8 @@ def relax(
         options = RelaxOptions(solver, gtol, maxiter)
     elif not isinstance(options, RelaxOptions):
         raise ValueError(f"options must be a RelaxOptions, got {type(options).__name__}")
+    # A NaN p would only show up as converged=False with a NaN norm.
+    check_range("p", p, 0.0, np.inf, closed=(True, False))
     u0 = jnp.asarray(u0, dtype=jnp.float64)
     if u0.shape[-2:] != (lattice.num_vertices, 2):
         raise ValueError(f"u0 must have shape ({lattice.num_vertices}, 2), got {u0.shape}")

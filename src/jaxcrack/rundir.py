@@ -39,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._checks import require_x64
 from .checkpoints import (
     CKPT_DIR,
     FORMAT_VERSION,
@@ -57,6 +58,7 @@ from .files import (
     CheckpointError,
     RunDirError,
     atomic_write,
+    file_sha256,
     json_bytes,
     npz_bytes,
     sha256_bytes,
@@ -80,7 +82,9 @@ __all__ = [
     "fingerprint",
     "new_manifest",
     "read_manifest",
+    "check_manifest",
     "write_manifest",
+    "verify_run",
     "check_major_version",
     "check_expected",
     "prepare_dir",
@@ -171,17 +175,128 @@ def read_manifest(path) -> dict:
     if not f.is_file():
         raise RunDirError(f"{path} is not a jaxcrack run directory (no {MANIFEST})")
     try:
-        m = json.loads(f.read_text())
+        m = json.loads(f.read_bytes().decode("utf-8"))
     except (OSError, ValueError) as exc:
         raise RunDirError(f"{f} cannot be read: {exc}") from exc
+    if not isinstance(m, dict):
+        raise RunDirError(
+            f"{f} is not a jaxcrack run manifest (a JSON {_json_type(m)}, not an object)"
+        )
     if m.get("format") != FORMAT:
         raise RunDirError(f"{f} is not a jaxcrack run manifest (format {m.get('format')!r})")
-    if int(m.get("format_version", 0)) > FORMAT_VERSION:
+    fv = m.get("format_version")
+    if isinstance(fv, int) and not isinstance(fv, bool) and fv > FORMAT_VERSION:
         raise RunDirError(
-            f"{path} uses run-directory format version {m['format_version']}; this jaxcrack "
+            f"{path} uses run-directory format version {fv}; this jaxcrack "
             f"reads up to version {FORMAT_VERSION}. Upgrade jaxcrack."
         )
+    check_manifest(m, f)
     return m
+
+
+def _json_type(x) -> str:
+    names = {dict: "object", list: "array", str: "string", bool: "boolean", type(None): "null"}
+    return names.get(type(x), "number")
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _is_num(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x)
+
+
+def _opt(pred):
+    return lambda x: x is None or pred(x)
+
+
+_STATUSES = ("running", "finished", "interrupted", "failed")
+
+# The documented manifest fields (README, "Command line and result files"): field, required,
+# test, what the test wants. Nested fields are written "a.b".
+_FIELDS = (
+    ("format_version", True, lambda x: _is_int(x) and x >= 1, "an integer >= 1"),
+    ("run_id", True, lambda x: isinstance(x, str), "a string"),
+    ("lattice", True, lambda x: isinstance(x, dict), "an object"),
+    ("lattice.nx", True, lambda x: _is_int(x) and x >= 1, "an integer >= 1"),
+    ("lattice.ny", True, lambda x: _is_int(x) and x >= 1, "an integer >= 1"),
+    ("params", True, lambda x: isinstance(x, dict), "an object"),
+    *((f"params.{k}", True, _is_num, "a finite number") for k in PARAM_KEYS),
+    ("gamma", True, lambda x: isinstance(x, dict), "an object"),
+    ("gamma.sha256", True, lambda x: isinstance(x, str), "a string"),
+    ("gamma.source", False, _opt(lambda x: isinstance(x, dict)), "an object or null"),
+    ("options", True, lambda x: isinstance(x, dict), "an object"),
+    ("checkpointing", False, lambda x: isinstance(x, dict), "an object"),
+    ("checkpointing.every_events", False, _opt(_is_int), "an integer or null"),
+    ("checkpointing.every_seconds", False, _opt(_is_num), "a number or null"),
+    ("checkpointing.keep", False, _is_int, "an integer"),
+    ("fingerprint", True, lambda x: isinstance(x, str), "a string"),
+    ("versions", True, lambda x: isinstance(x, dict), "an object"),
+    ("versions.jaxcrack", True, lambda x: isinstance(x, str), "a string"),
+    ("versions.jax", False, _opt(lambda x: isinstance(x, str)), "a string"),
+    ("versions.backend", False, _opt(lambda x: isinstance(x, str)), "a string"),
+    ("sessions", False, lambda x: isinstance(x, list), "an array"),
+    ("status", True, lambda x: x in _STATUSES, f"one of {list(_STATUSES)}"),
+    ("stop_reason", False, lambda x: isinstance(x, str), "a string"),
+    ("error", False, _opt(lambda x: isinstance(x, str)), "a string or null"),
+    ("n_events", True, lambda x: _is_int(x) and x >= 0, "an integer >= 0"),
+    ("latest_checkpoint", False, _opt(lambda x: isinstance(x, str)), "a string or null"),
+    ("onset_index", False, _opt(_is_int), "an integer or null"),
+    ("p_max_index", False, _opt(_is_int), "an integer or null"),
+    ("failed_event", False, _opt(_is_int), "an integer or null"),
+    ("n_nonconverged", False, lambda x: _is_int(x) and x >= 0, "an integer >= 0"),
+    ("wall_time_s", False, lambda x: _is_num(x) and x >= 0, "a number >= 0"),
+    ("label", False, _opt(lambda x: isinstance(x, str)), "a string or null"),
+    ("resumable", False, lambda x: isinstance(x, bool), "true or false"),
+)
+_MISSING = object()
+
+
+def check_manifest(m, f="run.json") -> None:
+    """:class:`RunDirError` naming the file ``f`` and the first field of the manifest ``m`` that
+    is missing or of the wrong type (the schema of the README's ``run.json`` row). Every reader
+    of a run directory (:func:`read_manifest`) goes through it."""
+    for name, required, ok, want in _FIELDS:
+        head, _, leaf = name.rpartition(".")
+        parent = m.get(head, _MISSING) if head else m
+        if not isinstance(parent, dict):
+            continue  # reported as the parent's error
+        value = parent.get(leaf, _MISSING)
+        if value is _MISSING:
+            if required:
+                raise RunDirError(f"{f} is not a valid run manifest: field {name!r} is missing")
+            continue
+        if not ok(value):
+            raise RunDirError(
+                f"{f} is not a valid run manifest: field {name!r} must be {want}, "
+                f"got {json.dumps(value)[:60]}"
+            )
+
+
+def verify_run(path, manifest: dict) -> list[str]:
+    """What in the run directory ``path`` does not match its manifest: the fingerprint over
+    lattice, parameters, gamma's SHA-256 and options (a hand-edited ``run.json``), and the
+    SHA-256 of ``gamma.npy``. An empty list when both match."""
+    path = Path(path)
+    out = []
+    fp = fingerprint(
+        manifest["lattice"], manifest["params"], manifest["gamma"]["sha256"], manifest["options"]
+    )
+    if fp != manifest["fingerprint"]:
+        out.append(
+            f"the lattice, parameters or options in {path / MANIFEST} do not match the "
+            "fingerprint the run was started with (the manifest was edited?)"
+        )
+    f = path / GAMMA_FILE
+    try:
+        ok = file_sha256(f) == manifest["gamma"]["sha256"]
+    except OSError as exc:
+        out.append(f"{f} cannot be read: {exc.strerror or exc}")
+    else:
+        if not ok:
+            out.append(f"{f} does not match the SHA-256 recorded in {MANIFEST} (corrupted?)")
+    return out
 
 
 def write_manifest(path: Path, manifest: dict) -> None:
@@ -232,13 +347,15 @@ def prepare_dir(path: Path, fingerprint_args, overwrite: bool) -> None:
     ``fingerprint_args``: ``(lattice, params, gamma SHA-256, options)`` of the new run."""
     if (path / MANIFEST).exists():
         try:
-            m = read_manifest(path)
-        except RunDirError:
-            m = None
+            m, why = read_manifest(path), None
+        except RunDirError as exc:
+            m, why = None, exc
         if overwrite:
             return
         if m is None:
-            raise RunDirError(f"{path} holds an unreadable {MANIFEST}; choose another --out")
+            raise RunDirError(
+                f"{path} holds an unreadable {MANIFEST} ({why}); choose another --out"
+            )
         lattice_d, params_d, gsha, options = fingerprint_args
         diffs = _diff(
             {**m["lattice"], **m["params"], "gamma_sha256": m["gamma"]["sha256"], **m["options"]},
@@ -318,7 +435,10 @@ def load_gamma_file(file, lattice) -> np.ndarray:
                     raise ValueError(f"gamma_file {file} holds {z.files}; name the array 'gamma'")
                 g = z[key]
         else:
-            g = np.loadtxt(file, dtype=np.float64).ravel()
+            try:
+                g = np.loadtxt(file, dtype=np.float64).ravel()
+            except ValueError as exc:  # not numbers, or not UTF-8 text
+                raise ValueError(f"gamma_file {file} cannot be read as text: {exc}") from None
     except ValueError:
         raise
     except Exception as exc:
@@ -356,10 +476,14 @@ def load_run(path, *, on_message=None):
     stop reason ``"interrupted"``, ``"failed"`` or ``"running"`` (a run still going or killed).
     Raises :class:`RunDirError` when ``path`` holds no usable run.
     """
+    require_x64()
     from .results import Snapshot, make_result
 
     path = Path(path)
     manifest = read_manifest(path)
+    problems = verify_run(path, manifest)
+    if problems:
+        raise RunDirError(f"refusing to load {path}: " + "; ".join(problems))
     found = latest_checkpoint(path, manifest, on_message=on_message)
     if found is None:
         raise RunDirError(f"{path} holds no valid checkpoint yet")
@@ -396,6 +520,7 @@ def save_run(result, path, *, overwrite: bool = False) -> Path:
     """Write a finished :class:`~jaxcrack.SimulationResult` (from simulate or simulate_batch)
     as a run directory that :func:`load_run` reads back. Such a directory cannot be resumed
     (the stop options of the run are not part of the result)."""
+    require_x64()
     from .results import ResumePoint
     from .step import InvasionState
 
@@ -454,8 +579,9 @@ def save_run(result, path, *, overwrite: bool = False) -> Path:
 
 
 def run_summary(path) -> dict:
-    """What ``jaxcrack info`` prints, as a dict: manifest fields, the checkpoints and whether
-    they verify, the snapshots, and the last checkpointed state (p, (p-1)/dgamma, dry
+    """What ``jaxcrack info`` prints, as a dict: manifest fields, what does not match it
+    (``problems``, see :func:`verify_run`), the checkpoints and whether they verify, the
+    snapshots, and the last checkpointed state (p, (p-1)/dgamma, dry
     fraction, X_max, X_0, stop reason)."""
     path = Path(path)
     m = read_manifest(path)
@@ -495,6 +621,7 @@ def run_summary(path) -> dict:
         }
     return {
         "path": str(path),
+        "problems": verify_run(path, m),
         "manifest": m,
         "checkpoints": ckpts,
         "snapshots": [k for k, _ in list_snapshots(path)],

@@ -47,6 +47,7 @@ from .files import (
     crash_test,
     npz_bytes,
     remove_temp_files,
+    slow_start_test,
     utc_now,
 )
 from .options import DEFAULT_GTOL, RunOptions
@@ -189,10 +190,13 @@ def simulate_to_dir(
     (``jaxcrack demo`` marks its own directories with it). ``gamma_source`` (JSON) records where
     gamma came from, e.g. ``{"seed": 0}``.
 
-    Invalid input raises ``ValueError`` (a :class:`~jaxcrack.rundir.RunDirError` for the
-    directory) before anything is written. Returns a :class:`RunOutcome`.
+    The directory lock (:class:`~jaxcrack.files.DirLock`) is taken first and held to the end,
+    so a second process on ``path`` is refused ("in use by another jaxcrack process") whatever
+    moment it starts. Invalid input raises ``ValueError`` (a
+    :class:`~jaxcrack.rundir.RunDirError` for the directory) before any run file is written; a
+    directory this call created is then removed again. Returns a :class:`RunOutcome`.
     """
-    from .disorder import check_gamma
+    from .disorder import check_gamma, warn_gamma_range
     from .invasion import Runner
     from .lattice import TriangularLattice
     from .results import versions as run_versions
@@ -224,37 +228,69 @@ def simulate_to_dir(
         "every_seconds": checkpoint_seconds,
         "keep": keep_checkpoints,
     }
-    if isinstance(lattice, TriangularLattice):
-        gamma = check_gamma(gamma, lattice)
-        manifest, gamma_bytes = new_manifest(
-            lattice, params, gamma, gamma_source, opts_d, cadence, versions
-        )
-        # Refuse an occupied directory before the (slow) start relaxation.
-        prepare_dir(
-            path,
-            (manifest["lattice"], manifest["params"], manifest["gamma"]["sha256"], opts_d),
-            overwrite,
-        )
-    # Validates every input (ValueError) and relaxes the start state.
-    runner = Runner(lattice, gamma, params, options=options)
-    path.mkdir(parents=True, exist_ok=True)
-    lock = DirLock(path)
-    if overwrite:
-        remove_run_files(path)
-    (path / CKPT_DIR).mkdir(exist_ok=True)
-    (path / SNAP_DIR).mkdir(exist_ok=True)
-    manifest["label"] = label
-    manifest["onset_index"] = runner.onset_index
-    manifest["p_max_index"] = runner.p_max_index
-    atomic_write(path / GAMMA_FILE, gamma_bytes)
-    empty = runner.resume_point().columns
-    atomic_write(path / EVENTS_CSV, events_csv_bytes(empty, runner.dp, float(params.dgamma)))
-    manifest["sessions"].append({"started": utc_now(), "from_event": 0, "versions": versions})
-    write_manifest(path, manifest)
+    if path.exists() and not path.is_dir():
+        raise RunDirError(f"output path {path} exists and is not a directory")
+    created = not path.exists()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise RunDirError(f"cannot create the output directory {path}: {exc}") from None
+    # The lock comes first and is held to the end: every check of the directory below and the
+    # files written after the start relaxation belong to this process alone.
+    try:
+        lock = DirLock(path)
+    except RunDirError:
+        if created:
+            _remove_empty_dir(path)
+        raise
     with lock:
+        try:
+            if isinstance(lattice, TriangularLattice):
+                gamma = check_gamma(gamma, lattice)
+                warn_gamma_range(gamma, params.dgamma)
+                manifest, gamma_bytes = new_manifest(
+                    lattice, params, gamma, gamma_source, opts_d, cadence, versions
+                )
+                # Refuse an occupied directory before the (slow) start relaxation.
+                prepare_dir(
+                    path,
+                    (manifest["lattice"], manifest["params"], manifest["gamma"]["sha256"], opts_d),
+                    overwrite,
+                )
+            slow_start_test()
+            # Validates every input (ValueError) and relaxes the start state.
+            runner = Runner(lattice, gamma, params, options=options)
+        except BaseException:
+            if created:
+                _remove_empty_dir(path)
+            raise
+        if overwrite:
+            remove_run_files(path)
+        (path / CKPT_DIR).mkdir(exist_ok=True)
+        (path / SNAP_DIR).mkdir(exist_ok=True)
+        # Temporary files of a process killed before its run.json existed.
+        remove_temp_files(path, path / CKPT_DIR, path / SNAP_DIR)
+        manifest["label"] = label
+        manifest["onset_index"] = runner.onset_index
+        manifest["p_max_index"] = runner.p_max_index
+        atomic_write(path / GAMMA_FILE, gamma_bytes)
+        empty = runner.resume_point().columns
+        atomic_write(path / EVENTS_CSV, events_csv_bytes(empty, runner.dp, float(params.dgamma)))
+        manifest["sessions"].append({"started": utc_now(), "from_event": 0, "versions": versions})
+        write_manifest(path, manifest)
         return _drive(
             path, manifest, runner, should_stop, callbacks or Callbacks(), resumed_from=None
         )
+
+
+def _remove_empty_dir(path: Path) -> None:
+    """Remove ``path`` (created by this run, refused before anything was written) and its lock
+    file; leave it where anything else is in it."""
+    try:
+        (path / ".lock").unlink()
+        path.rmdir()
+    except OSError:
+        pass
 
 
 def resume_dir(
@@ -302,10 +338,11 @@ def resume_dir(
         )
     cad = dict(manifest.get("checkpointing", {}))
     if checkpoint_every is not None or checkpoint_seconds is not None:
+        # The same validation as a new run's (0 is refused, not taken as "unchanged").
         check_cadence(
-            checkpoint_every or cad.get("every_events"),
-            checkpoint_seconds or cad.get("every_seconds"),
-            int(cad.get("keep", 2)),
+            cad.get("every_events") if checkpoint_every is None else checkpoint_every,
+            cad.get("every_seconds") if checkpoint_seconds is None else checkpoint_seconds,
+            cad.get("keep", 2),
         )
         if checkpoint_every is not None:
             cad["every_events"] = checkpoint_every
@@ -470,6 +507,15 @@ def _drive(path, manifest, runner, should_stop, cb, *, resumed_from) -> RunOutco
             reason = "failed"
         manifest["stop_reason"] = reason
         _write_checkpoint(path, manifest, runner, wall(), cb)
+    except OSError as exc:  # a full disk, a folder made read-only: keep what was checkpointed
+        _mark_write_failed(path, manifest, runner, exc)
+        raise RunFailed(
+            f"cannot write the run directory: {exc}. The run is marked failed at event "
+            f"{runner.n_events(0)}; free space (or make {path} writable) and continue it with "
+            f"`jaxcrack resume {path}`",
+            runner.n_events(0),
+            exc,
+        ) from exc
     finally:
         log.close()
     result = runner.results(interrupted=status == "interrupted")[0]
@@ -484,6 +530,28 @@ def _drive(path, manifest, runner, should_stop, cb, *, resumed_from) -> RunOutco
         resumed_from=resumed_from,
         failed_event=failed_event,
     )
+
+
+def _mark_write_failed(path, manifest, runner, exc) -> None:
+    """Best effort: status ``failed`` in run.json (it may not fit on a full disk either; the
+    checkpoints written so far are what resume uses in any case)."""
+    remove_temp_files(path, path / CKPT_DIR, path / SNAP_DIR)
+    # Snapshots after the newest checkpoint: resume removes them anyway; free their space
+    # for run.json.
+    for k, f in list_snapshots(path):
+        if k > int(manifest.get("n_events") or 0):
+            try:
+                f.unlink()
+            except OSError:
+                pass
+    manifest["status"] = "failed"
+    manifest["stop_reason"] = "failed"
+    manifest["failed_event"] = runner.n_events(0)
+    manifest["error"] = f"cannot write the run directory: {exc}"
+    try:
+        write_manifest(path, manifest)
+    except OSError:
+        pass
 
 
 def _converged_rec(r) -> bool:

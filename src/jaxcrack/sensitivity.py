@@ -167,6 +167,7 @@ def relaxed_state(
     Returns:
       ``u`` ``(N, 2)``, or ``(u, info)``.
     """
+    require_x64()
     ropts = _relax_options(solver, gtol, maxiter)
     lopts, reg = tangent_options(ridge, mask_unsupported, cg_rtol, cg_maxiter)
     phi, p, params = as_f64(phi), as_f64(p), params64(params)
@@ -224,6 +225,7 @@ def relaxed_energy(
     Returns ``J*`` (scalar), or ``(J*, u*, info)`` with ``return_state`` (``u*`` carries no
     derivative there; use :func:`relaxed_state` for that).
     """
+    require_x64()
     ropts = _relax_options(solver, gtol, maxiter)
     phi, p, gamma, params = as_f64(phi), as_f64(p), as_f64(gamma), params64(params)
     x, info = _relax_sg(lattice, ropts, as_f64(u0), phi, p, params)
@@ -496,6 +498,7 @@ def next_event_pressure(
     Returns:
       :class:`NextEvent`.
     """
+    require_x64()
     ropts = _relax_options(solver, gtol, maxiter)
     lopts, reg = tangent_options(ridge, mask_unsupported, cg_rtol, cg_maxiter)
     if not (isinstance(ptol, float) and 0 < ptol < 1):
@@ -556,6 +559,7 @@ def onset_pressure(K, G, dgamma=None, nu: float = 2.0, *, gamma_min=None):
     and derivative) where air never invades. Broadcasts
     over ``K``, ``G``, ``gamma_min``; jit/vmap/grad/jacfwd all apply.
     """
+    require_x64()
     if gamma_min is None:
         if dgamma is None:
             raise ValueError("onset_pressure needs dgamma or gamma_min")
@@ -571,6 +575,7 @@ def gamma_parameter(K, G, dgamma, p=None, nu: float = 2.0):
     the implicit one, so ``jax.grad`` of Gamma with respect to ``K``, ``G`` and ``dgamma`` is
     exact (plain autodiff of the closed form otherwise).
     """
+    require_x64()
     if p is None:
         p = onset_pressure(K, G, dgamma, nu)
     return analytic.gamma_parameter(as_f64(K), as_f64(G), as_f64(dgamma), p=as_f64(p), nu=nu)
@@ -614,4 +619,5 @@ def flip_cell(lattice: TriangularLattice, u, phi, p, gamma):
     :class:`NotDifferentiableError`. Apply ``jax.lax.stop_gradient`` to the inputs to hold the
     choice fixed deliberately.
     """
+    require_x64()
     return _flip(lattice, as_f64(u), as_f64(phi), as_f64(p), as_f64(gamma))

@@ -10,6 +10,9 @@
 - ``"plbfgs-strip"``: the same with the operator homogenised over each strip from the per-cell
   Hessians of the warm start, so it follows a growing dry region; ``"plbfgs-restart"`` rebuilds
   that operator every 300 iterations.
+- ``"auto-current"``: ``"auto"`` whose first stage is L-BFGS preconditioned by the exact
+  inverse of the current stiffness (the PSD-projected element Hessians of the warm start,
+  :mod:`jaxcrack.blockchol`), see :func:`auto_current`.
 - ``"newton"``: projected Newton with sparse direct solves on the host; ``"newton-tr"``:
   trust-region Newton-Krylov (:mod:`jaxcrack.newton`).
 - ``"jaxopt-lbfgs"``, ``"jaxopt-ncg"``, ``"optax-lbfgs"``: library minimisers
@@ -28,7 +31,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jax import lax
 
-from . import precond
+from . import blockchol, precond
 from .adapters import jaxopt_minimize, optax_minimize
 from .contract import Problem, combine_info, inf_norm, relax_info
 from .lbfgs import lbfgs_minimize
@@ -43,8 +46,10 @@ __all__ = [
     "KEEPS_CONVERGED_START",
     "preconditioner",
     "hess_blocks",
+    "current_preconditioner",
     "fallback",
     "auto",
+    "auto_current",
     "solve",
 ]
 
@@ -109,6 +114,47 @@ def _plbfgs(pb, x0, opts):
 
 def _plbfgs_strip(pb, x0, opts):
     return _plbfgs_stage(pb, x0, opts, opts.iteration_cap, x_strip=x0)
+
+
+def current_preconditioner(pb: Problem, x, opts: RelaxOptions):
+    """``q -> K(x)^{-1} q`` with ``K(x)`` the assembled element Hessians of the state ``x``,
+    each projected onto its PSD part, plus ``opts.stiffness_ridge`` (:mod:`jaxcrack.blockchol`:
+    exact, block-tridiagonal Cholesky, pure JAX)."""
+    k = hess_blocks(pb.lattice, pb.params)(x)
+    factor = blockchol.factorize(pb.lattice, k, opts.stiffness_ridge)
+    return lambda q: blockchol.apply_inverse(pb.lattice, factor, q)
+
+
+def _current_descent(pb, x0, opts, previous, maxiter):
+    """L-BFGS whose initial inverse Hessian is the exact inverse of the current stiffness
+    (DESIGN.md section 3: the operator that pays is the current one), built at the warm start
+    and rebuilt at the state reached whenever the L-BFGS stalls (a failed line search from a
+    fresh start) before ``gtol``; it stops when a rebuilt operator makes no progress or after
+    ``maxiter`` iterations in all."""
+
+    def cond(c):
+        x, it, nge, gn, progress = c
+        return (gn > opts.gtol) & jnp.isfinite(gn) & (it < maxiter) & progress
+
+    def body(c):
+        x, it, nge, gn, _ = c
+        x2, info = lbfgs_minimize(
+            pb.grad_fn,
+            x,
+            opts.gtol,
+            maxiter - it,
+            hinv=current_preconditioner(pb, x, opts),
+            value_and_grad_fn=_descent_vg(pb, opts),
+            armijo_ftol=opts.armijo_ftol,
+        )
+        progress = info.grad_norm < gn
+        x2 = jnp.where(progress, x2, x)
+        gn2 = jnp.minimum(info.grad_norm, gn)
+        return x2, it + info.iterations, nge + info.grad_evals, gn2, progress
+
+    c = (x0, jnp.array(0), jnp.array(1), inf_norm(pb.grad_fn(x0)), jnp.array(True))
+    x, it, nge, gn, _ = lax.while_loop(cond, body, c)
+    return x, relax_info(it, nge, gn, x, opts.gtol)
 
 
 def _plbfgs_restart(pb, x0, opts):
@@ -195,6 +241,13 @@ _AUTO_TAIL = fallback(_auto_newton, _auto_continue)
 _AUTO = fallback(_auto_descent, _AUTO_TAIL)
 
 
+def _auto_current_descent(pb, x0, opts, previous):
+    return _current_descent(pb, x0, opts, previous, min(opts.auto_switch, opts.iteration_cap))
+
+
+_AUTO_CURRENT = fallback(_auto_current_descent, _AUTO_TAIL)
+
+
 def auto(pb: Problem, x0, opts: RelaxOptions):
     """The default, descent first and Newton near the minimum (DESIGN.md section 3):
 
@@ -220,6 +273,16 @@ def auto(pb: Problem, x0, opts: RelaxOptions):
     return _AUTO(pb, x0, opts)
 
 
+def auto_current(pb: Problem, x0, opts: RelaxOptions):
+    """:func:`auto` with the current stiffness in its first stage: L-BFGS preconditioned by
+    the exact inverse of the PSD-projected stiffness of the warm start (rebuilt where it
+    stalls, :mod:`jaxcrack.blockchol`) for up to ``opts.auto_switch`` iterations, then, if not
+    converged, the projected Newton and L-BFGS continuation of ``auto``'s stages 2 and 3."""
+    if opts.iteration_cap <= opts.auto_switch:
+        return _auto_current_descent(pb, x0, opts, None)
+    return _AUTO_CURRENT(pb, x0, opts)
+
+
 REGISTRY = {
     "auto": auto,
     "plbfgs": _plbfgs,
@@ -227,6 +290,7 @@ REGISTRY = {
     "newton-tr": _newton_tr,
     "plbfgs-strip": _plbfgs_strip,
     "plbfgs-restart": _plbfgs_restart,
+    "auto-current": auto_current,
     "lbfgs": _lbfgs,
     "jaxopt-lbfgs": _jaxopt("jaxopt-lbfgs"),
     "jaxopt-ncg": _jaxopt("jaxopt-ncg"),
@@ -236,9 +300,9 @@ assert tuple(REGISTRY) == SOLVERS, "the registry and options.SOLVERS must list t
 
 
 # The solvers that return the warm start unchanged (0 iterations) when it already satisfies
-# gtol; jaxopt's loops test their own l2 criterion and may still take steps. The driver skips
-# the start relaxation (and its compilation) for these when the analytic start is an
-# equilibrium; tests/test_solver_contract.py checks the property for every name.
+# gtol; jaxopt's loops test their own l2 criterion and may still take steps. For these, the
+# driver's skipping of the start relaxation at an equilibrium (invasion.Runner) is bitwise what
+# relaxing would give; tests/test_solver_contract.py checks the property for every name.
 KEEPS_CONVERGED_START = frozenset(SOLVERS) - {"jaxopt-lbfgs", "jaxopt-ncg"}
 
 

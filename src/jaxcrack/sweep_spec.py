@@ -32,6 +32,7 @@ from .config import (
     config_value,
     default_snapshot_every,
 )
+from .disorder import SEED_MAX
 from .runloop import check_cadence
 
 __all__ = [
@@ -51,6 +52,7 @@ __all__ = [
 ]
 
 POINT_FORMAT = "jaxcrack-sweep-point"
+MAX_SEEDS = 1_000_000  # seeds of one ensemble (a range is listed whole)
 FORMAT_VERSION = 1
 HASH_CHARS = 16
 TABLES = ("sweep", "base", "grid", "points")
@@ -142,7 +144,18 @@ def parse_seeds(value, where: str = "seeds") -> list[int]:
         elif len(parts) not in (2, 3) or (len(parts) == 3 and parts[2] < 1):
             raise SpecError(f"{where} must be {form}; got {value!r}")
         else:
-            out = list(range(*parts))
+            if max(parts[:2]) > SEED_MAX + 1:
+                raise SpecError(
+                    f"{where}: seeds must be <= 2**63 - 1 = {SEED_MAX} (the largest seed "
+                    f"jax.random.key accepts); got {value!r}"
+                )
+            rng = range(*parts)
+            if len(rng) > MAX_SEEDS:
+                raise SpecError(
+                    f"{where} range {text!r} holds {len(rng)} seeds; at most {MAX_SEEDS} are "
+                    "allowed in one ensemble"
+                )
+            out = list(rng)
             if not out or parts[0] < 0:
                 raise SpecError(
                     f"{where} range {text!r} is empty or negative; give START:STOP with "
@@ -160,6 +173,11 @@ def parse_seeds(value, where: str = "seeds") -> list[int]:
         raise SpecError(f"{where} must be {form}; got {value!r}")
     if any(s < 0 for s in out):
         raise SpecError(f"{where}: seeds must be >= 0, got {min(out)}")
+    if any(s > SEED_MAX for s in out):
+        raise SpecError(
+            f"{where}: seeds must be <= 2**63 - 1 = {SEED_MAX} (the largest seed "
+            f"jax.random.key accepts); got {max(out)}"
+        )
     if len(set(out)) != len(out):
         raise SpecError(f"{where}: seed {[s for s in out if out.count(s) > 1][0]} appears twice")
     return sorted(out)
@@ -205,12 +223,13 @@ def _canonical(opts: dict, where: str) -> dict:
 
     from . import analytic
     from .invasion import validate_model
-    from .lattice import TriangularLattice
+    from .lattice import TriangularLattice, check_run_memory
     from .options import RunOptions
     from .params import Params
 
     o = dict(opts)
     try:
+        check_run_memory(o["nx"], o["ny"])
         lattice = TriangularLattice(o["nx"], o["ny"])
         with warnings.catch_warnings():
             # a negative Poisson ratio is allowed; the run itself repeats the warning
@@ -344,10 +363,10 @@ def spec_from_dict(raw: dict, *, source: str = "<dict>", text: str = "") -> Swee
     for i, (combo, origin) in enumerate(combos):
         o = {k: DEFAULTS[k] for k in keys if k in DEFAULTS}
         o["seeds"] = [DEFAULTS["seed"]]
-        for layer in (base, combo):
+        for layer, table in ((base, "[base]"), (combo, origin)):
             if "size" in layer:
                 if "nx" in layer or "ny" in layer:
-                    raise SpecError(f"{source}: {origin}: give size or nx/ny, not both")
+                    raise SpecError(f"{source}: {table}: give size or nx/ny, not both")
                 o["nx"] = o["ny"] = layer["size"]
             o.update({k: v for k, v in layer.items() if k != "size"})
         where = f"{source}: point {i} ({origin}: " + ", ".join(f"{k}={v}" for k, v in combo.items())
@@ -367,9 +386,11 @@ def load_spec(file) -> SweepSpec:
     except ModuleNotFoundError:  # Python 3.10
         import tomli as tomllib
     try:
-        text = Path(file).read_text()
+        text = Path(file).read_bytes().decode("utf-8")
     except OSError as exc:
         raise SpecError(f"sweep file {file} cannot be read: {exc.strerror}") from exc
+    except UnicodeDecodeError as exc:
+        raise SpecError(f"sweep file {file} is not UTF-8 text (TOML must be): {exc}") from None
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -1,0 +1,204 @@
+"""Whole runs, not first events: relaxation cost as the layer dries (issue 11).
+
+For each case (the IP-like and the Fig. 2 parameters of issue 11, 32x32, seed 0) and each
+solver, one ``jaxcrack.simulate`` run to a dry fraction of 0.3 (``--dry``). Reported per run:
+wall time, events, the median gradient evaluations of the relaxation after a flip in each
+dry-fraction band, the pressure-step evaluations, non-converged events, and whether the flip
+sequence (cell, p_index) equals the reference solver's (the first solver listed, ``auto`` by
+default); where they part, the first differing event. The cost of one ``auto-current``
+factorisation is measured in gradient equivalents (wall time of a factorisation divided by that
+of one value-and-gradient evaluation, medians of interleaved calls).
+
+Resumable: each finished run is stored in ``--cache`` (one .npz per case and solver) and not
+recomputed; the summary JSON is rewritten at the end.
+
+    python scripts/bench_late.py                       # both cases, auto vs auto-current
+    python scripts/bench_late.py --cases ip --dry 0.1  # a quicker look
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import jaxcrack as jc  # noqa: E402
+from jaxcrack import blockchol  # noqa: E402
+from jaxcrack.mechanics import free_to_full, full_to_free, mechanical_energy  # noqa: E402
+from jaxcrack.solvers import hess_blocks  # noqa: E402
+
+CASES = {
+    "ip": dict(K=1e4, G=1e3, dgamma=1e-2),
+    "fig2": dict(K=1e5, G=2e4, dgamma=1e-3),
+}
+BANDS = ((0.0, 0.02), (0.02, 0.05), (0.05, 0.1), (0.1, 0.2), (0.2, 0.3), (0.3, 1.0))
+
+
+def run_one(case, solver, n, dry, seed, cache: Path):
+    f = cache / f"{case}-{n}x{n}-s{seed}-dry{dry:g}-{solver}.npz"
+    if f.exists():
+        z = np.load(f)
+        return {k: z[k] for k in z.files}
+    lat = jc.TriangularLattice(n, n)
+    prm = jc.Params(**CASES[case])
+    gamma = jc.random_gamma(seed, lat, prm.dgamma)
+    t0 = time.perf_counter()
+    res = jc.simulate(lat, gamma, prm, stop_dry_fraction=dry, solver=solver, progress=False)
+    wall = time.perf_counter() - t0
+    ev, ob = res.events, res.observables
+    out = dict(
+        cell=ev.cell,
+        p_index=ev.p_index,
+        grad_evals=ev.grad_evals,
+        iterations=ev.iterations,
+        p_step_grad_evals=ev.p_step_grad_evals,
+        converged=ev.converged & ev.p_steps_converged,
+        margin=ev.margin,
+        dry_fraction=ob.dry_fraction,
+        wall_s=np.asarray(wall),
+        stop_reason=np.asarray(res.stop_reason),
+        u=res.u,
+        phi=res.phi,
+        p=np.asarray(res.p),
+    )
+    cache.mkdir(parents=True, exist_ok=True)
+    tmp = f.with_suffix(".tmp.npz")
+    np.savez(tmp, **out)
+    tmp.replace(f)
+    return out
+
+
+def bands(r):
+    out = {}
+    for lo, hi in BANDS:
+        sel = (r["dry_fraction"] > lo) & (r["dry_fraction"] <= hi)
+        if lo == 0.0:
+            sel = r["dry_fraction"] <= hi
+        if np.any(sel):
+            out[f"{lo:g}-{hi:g}"] = dict(
+                events=int(sel.sum()),
+                median_grad_evals=float(np.median(r["grad_evals"][sel])),
+                mean_grad_evals=float(np.mean(r["grad_evals"][sel])),
+                median_iterations=float(np.median(r["iterations"][sel])),
+            )
+    return out
+
+
+def factor_cost(n, case, rounds=20):
+    """Wall time of one auto-current factorisation (+ one solve) in value-and-grad units."""
+    lat = jc.TriangularLattice(n, n)
+    prm = jc.Params(**CASES[case])
+    p = float(jc.analytic.onset_pressure(prm.K, prm.G, prm.dgamma))
+    u = jc.analytic.uniaxial_displacement(lat, p, prm.K, prm.G)
+    x = full_to_free(lat, u)
+    phi = jnp.zeros(lat.num_cells)
+    vg = jax.jit(
+        jax.value_and_grad(lambda x: mechanical_energy(lat, free_to_full(lat, x), phi, p, prm))
+    )
+
+    @jax.jit
+    def fac(x):
+        f = blockchol.factorize(lat, hess_blocks(lat, prm)(x), 1e-8)
+        return f
+
+    @jax.jit
+    def sol(f, g):
+        return blockchol.apply_inverse(lat, f, g)
+
+    f0 = fac(x)
+    jax.block_until_ready((vg(x), sol(f0, x)))
+    tv, tf, ts = [], [], []
+    for _ in range(rounds):
+        t = time.perf_counter()
+        jax.block_until_ready(vg(x))
+        tv.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        jax.block_until_ready(fac(x))
+        tf.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        jax.block_until_ready(sol(f0, x))
+        ts.append(time.perf_counter() - t)
+    mv, mf, ms = map(np.median, (tv, tf, ts))
+    return dict(
+        value_and_grad_us=mv * 1e6,
+        factorize_us=mf * 1e6,
+        solve_us=ms * 1e6,
+        factorize_in_grads=mf / mv,
+        solve_in_grads=ms / mv,
+    )
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cases", default="ip,fig2")
+    ap.add_argument("--solvers", default="auto,auto-current")
+    ap.add_argument("--n", type=int, default=32)
+    ap.add_argument("--dry", type=float, default=0.3)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--cache", default="scripts/.cache/bench_late")
+    ap.add_argument("--out", default="docs/benchmarks/late_stage.json")
+    args = ap.parse_args(argv)
+    cache = Path(args.cache)
+    solvers = args.solvers.split(",")
+    summary = dict(n=args.n, dry=args.dry, seed=args.seed, cases={})
+    for case in args.cases.split(","):
+        runs = {}
+        for s in solvers:
+            print(f"[{case}] {s} ...", flush=True)
+            runs[s] = run_one(case, s, args.n, args.dry, args.seed, cache)
+            r = runs[s]
+            print(
+                f"[{case}] {s}: {len(r['cell'])} events, {float(r['wall_s']):.1f} s, "
+                f"nonconverged {int((~r['converged']).sum())}",
+                flush=True,
+            )
+        ref = runs[solvers[0]]
+        rows = {}
+        for s, r in runs.items():
+            k = min(len(ref["cell"]), len(r["cell"]))
+            same = (ref["cell"][:k] == r["cell"][:k]) & (ref["p_index"][:k] == r["p_index"][:k])
+            first_diff = (
+                None
+                if same.all() and len(ref["cell"]) == len(r["cell"])
+                else int(np.argmin(same) if not same.all() else k)
+            )
+            rows[s] = dict(
+                events=int(len(r["cell"])),
+                wall_s=float(r["wall_s"]),
+                stop_reason=str(r["stop_reason"]),
+                nonconverged=int((~r["converged"]).sum()),
+                total_grad_evals=int(r["grad_evals"].sum() + r["p_step_grad_evals"].sum()),
+                flip_grad_evals=int(r["grad_evals"].sum()),
+                p_step_grad_evals=int(r["p_step_grad_evals"].sum()),
+                same_flips_as_reference=first_diff is None,
+                first_differing_event=first_diff,
+                max_margin_diff_common=float(
+                    np.max(
+                        np.abs(ref["margin"][: first_diff or k] - r["margin"][: first_diff or k])
+                    )
+                )
+                if (first_diff or k) > 0
+                else 0.0,
+                bands=bands(r),
+            )
+            print(f"[{case}] {s}: {json.dumps(rows[s], indent=None)}", flush=True)
+        summary["cases"][case] = dict(params=CASES[case], runs=rows)
+        summary["cases"][case]["factorization"] = factor_cost(args.n, case)
+        print(f"[{case}] factorisation: {summary['cases'][case]['factorization']}", flush=True)
+    summary["machine"] = dict(loadavg=list(__import__("os").getloadavg()))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

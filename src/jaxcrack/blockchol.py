@@ -1,0 +1,130 @@
+"""The exact inverse of the current stiffness: a block-tridiagonal Cholesky factorisation.
+
+The assembled Hessian of ``J~`` over the free vertices couples a vertex row ``i`` only with rows
+``i - 1`` and ``i + 1`` (each cell spans two rows), so in the dof order of
+:func:`~jaxcrack.mechanics.full_to_free` (row-major, ``2 ny`` dofs per row) it is block
+tridiagonal with dense ``(2 ny, 2 ny)`` blocks; the periodic wrap in y stays inside the blocks.
+:func:`factorize` assembles it from element blocks ``k (M, 6, 6)`` (those of the current state,
+each projected onto its positive semi-definite part, :func:`jaxcrack.solvers.hess_blocks`),
+adds a ridge for the zero-stiffness directions of expanded dry cells, and factors it by block
+Thomas elimination (dense Cholesky inverses of the blocks); :func:`apply_inverse` solves
+with it by matrix-vector products.
+
+Cost: ``(nx - 1)`` dense ``(2 ny)^3`` factorisations (80x80: about 1e9 flops) and
+``6 (nx - 1) (2 ny)^2`` flops per solve, in pure JAX (``lax.scan``), so it runs under ``jit``,
+``vmap`` and on a GPU. The all-wet FFT operator of :mod:`jaxcrack.precond` is exact only for the
+uniform state; this one is exact for the warm start itself (DESIGN.md section 3).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jax.scipy.linalg import cho_solve
+
+from .lattice import TriangularLattice
+
+__all__ = ["BlockCholesky", "assemble", "factorize", "apply_inverse"]
+
+
+class BlockCholesky(NamedTuple):
+    """Block-Thomas factors of the block-tridiagonal operator, as explicit dense blocks so that
+    a solve is matrix-vector products only (a factorisation is used for many solves): ``Sinv
+    (R, w, w)`` the inverses of the Schur complements ``S_i``, ``G (R - 1, w, w)`` the forward
+    multipliers ``L_{i-1} S_{i-1}^{-1}`` (stored for row ``i``), ``H (R - 1, w, w)`` the
+    backward ones ``S_i^{-1} L_i^T``, for ``R = nx - 1`` free rows of ``w = 2 ny`` dofs."""
+
+    Sinv: jax.Array
+    G: jax.Array
+    H: jax.Array
+
+
+@functools.lru_cache(maxsize=32)
+def _scatter_index(lattice: TriangularLattice) -> np.ndarray:
+    """``(M * 36,)`` flat targets of every element entry in the buffer ``[D (R, w, w),
+    L (R - 1, w, w)]``; entries of fixed dofs and the upper off-diagonal copies point one past
+    the end (dropped)."""
+    ny, R = lattice.ny, lattice.nx - 1
+    w = 2 * ny
+    nf = lattice.num_free_vertices
+    cells = lattice.cells  # (M, 3)
+    dof = np.stack([2 * cells, 2 * cells + 1], axis=-1).reshape(-1, 6)  # global dof ids
+    free = np.repeat(cells < nf, 2, axis=1)
+    row = dof // w  # vertex row of each dof (free rows only matter)
+    col = dof % w
+    rp, rq = row[:, :, None], row[:, None, :]
+    cp, cq = col[:, :, None], col[:, None, :]
+    size_d = R * w * w
+    end = size_d + (R - 1) * w * w
+    diag = rp * w * w + cp * w + cq
+    low = size_d + rq * w * w + cp * w + cq  # row(p) = row(q) + 1: block (rq + 1, rq)
+    idx = np.where(rp == rq, diag, np.where(rp == rq + 1, low, end))
+    keep = free[:, :, None] & free[:, None, :]
+    idx = np.where(keep, idx, end)
+    return idx.reshape(-1).astype(np.int64)
+
+
+def assemble(lattice: TriangularLattice, k_elem):
+    """``(D (R, w, w), L (R - 1, w, w))``: the diagonal and sub-diagonal blocks of the
+    assembled free-dof operator from element blocks ``k_elem (M, 6, 6)``."""
+    R, w = lattice.nx - 1, 2 * lattice.ny
+    idx = jnp.asarray(_scatter_index(lattice))
+    size = R * w * w + (R - 1) * w * w
+    buf = jnp.zeros(size, k_elem.dtype).at[idx].add(k_elem.reshape(-1), mode="drop")
+    D = buf[: R * w * w].reshape(R, w, w)
+    L = buf[R * w * w :].reshape(R - 1, w, w)
+    return D, L
+
+
+def factorize(lattice: TriangularLattice, k_elem, ridge) -> BlockCholesky:
+    """Factor ``K + ridge * max_diag * I`` (``K`` assembled from ``k_elem (M, 6, 6)``, PSD)."""
+    D, L = assemble(lattice, k_elem)
+    w = D.shape[-1]
+    eye = jnp.eye(w, dtype=D.dtype)
+    dmax = jnp.max(jnp.diagonal(D, axis1=-2, axis2=-1))
+    D = D + (ridge * jnp.maximum(dmax, 1e-300)) * eye
+
+    def inverse(S):
+        c = jnp.linalg.cholesky(0.5 * (S + S.T))
+        return cho_solve((c, True), eye)
+
+    def step(Sinv_prev, xs):
+        D_i, L_prev = xs
+        # S_i = D_i - L_{i-1} S_{i-1}^{-1} L_{i-1}^T
+        G = L_prev @ Sinv_prev
+        Sinv = inverse(D_i - G @ L_prev.T)
+        return Sinv, (Sinv, G)
+
+    Sinv0 = inverse(D[0])
+    _, (Sinv_rest, G) = lax.scan(step, Sinv0, (D[1:], L))
+    Sinv = jnp.concatenate([Sinv0[None], Sinv_rest])
+    H = Sinv[:-1] @ jnp.swapaxes(L, -1, -2)
+    return BlockCholesky(Sinv, G, H)
+
+
+def apply_inverse(lattice: TriangularLattice, f: BlockCholesky, g):
+    """``x = K^{-1} g`` for a free-dof vector ``g (2 N_free,)``."""
+    R, w = lattice.nx - 1, 2 * lattice.ny
+    b = g.reshape(R, w)
+
+    def fwd(z_prev, xs):
+        b_i, G_i = xs
+        z = b_i - G_i @ z_prev
+        return z, z
+
+    _, zs = lax.scan(fwd, b[0], (b[1:], f.G))
+    z = jnp.concatenate([b[:1], zs])
+
+    def bwd(x_next, xs):
+        z_i, Sinv_i, H_i = xs
+        x = Sinv_i @ z_i - H_i @ x_next
+        return x, x
+
+    x_last = f.Sinv[-1] @ z[-1]
+    _, xs = lax.scan(bwd, x_last, (z[:-1], f.Sinv[:-1], f.H), reverse=True)
+    return jnp.concatenate([xs, x_last[None]]).reshape(-1)

@@ -1,0 +1,75 @@
+"""The block-tridiagonal Cholesky of the current stiffness inverts the assembled operator
+exactly."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxcrack as jc
+from jaxcrack import analytic, blockchol
+from jaxcrack.mechanics import free_to_full, full_to_free, mechanical_energy
+from jaxcrack.solvers import hess_blocks
+
+RIDGE = 1e-8
+
+
+def _state(nx, ny, seed=0):
+    lat = jc.TriangularLattice(nx, ny)
+    prm = jc.Params(1e4, 1e3, 1e-2)
+    u = analytic.uniaxial_displacement(lat, 1.0, 1e4, 1e3)
+    u = u + 1e-3 * jax.random.normal(jax.random.key(seed), (lat.num_vertices, 2))
+    return lat, prm, full_to_free(lat, u)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _solve(lat, k, g):
+    return blockchol.apply_inverse(lat, blockchol.factorize(lat, k, RIDGE), g)
+
+
+def _dense(lat, k):
+    """The assembled free-dof operator by a plain loop over cells (the reference)."""
+    nf = lat.num_free_vertices
+    n = 2 * nf
+    K = np.zeros((n, n))
+    k = np.asarray(k)
+    for m, tri in enumerate(lat.cells):
+        dofs = [(2 * v + c) if v < nf else -1 for v in tri for c in (0, 1)]
+        for a, da in enumerate(dofs):
+            for b, db in enumerate(dofs):
+                if da >= 0 and db >= 0:
+                    K[da, db] += k[m, a, b]
+    return K + RIDGE * np.max(np.diag(K)) * np.eye(n)
+
+
+def test_inverse_is_exact_on_a_periodic_lattice():
+    for nx, ny in ((3, 3), (6, 5)):
+        lat, prm, x = _state(nx, ny)
+        k = jax.jit(hess_blocks(lat, prm))(x)
+        K = _dense(lat, k)
+        g = np.random.default_rng(nx).normal(size=x.shape[0])
+        y = np.asarray(_solve(lat, k, jnp.asarray(g)))
+        assert np.max(np.abs(K @ y - g)) <= 1e-12 * np.max(np.abs(g)), (nx, ny)
+
+
+def test_psd_projection_equals_the_hessian_where_the_energy_is_convex():
+    # In the compressed all-wet state every element Hessian is positive definite, so the
+    # assembled operator is the exact Hessian of J~ and one preconditioned step is Newton's.
+    lat = jc.TriangularLattice(5, 4)
+    prm = jc.Params(1e4, 1e3, 1e-2)
+    x = full_to_free(lat, analytic.uniaxial_displacement(lat, 1.0, 1e4, 1e3))
+    phi = jnp.zeros(lat.num_cells)
+    H = jax.hessian(lambda x: mechanical_energy(lat, free_to_full(lat, x), phi, 1.0, prm))(x)
+    K = _dense(lat, hess_blocks(lat, prm)(x))
+    np.testing.assert_allclose(K, np.asarray(H), atol=1e-8 * np.max(np.abs(K)))
+
+
+def test_jit_and_vmap():
+    lat, prm, x = _state(4, 4)
+    k = hess_blocks(lat, prm)(x)
+    g = jnp.asarray(np.random.default_rng(1).normal(size=(3, x.shape[0])))
+    f = jax.jit(lambda k: blockchol.factorize(lat, k, RIDGE))(k)
+    ys = jax.vmap(lambda g: blockchol.apply_inverse(lat, f, g))(g)
+    y0 = blockchol.apply_inverse(lat, blockchol.factorize(lat, k, RIDGE), g[0])
+    np.testing.assert_allclose(np.asarray(ys[0]), np.asarray(y0), rtol=1e-12, atol=1e-15)
