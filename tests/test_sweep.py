@@ -240,32 +240,42 @@ def killed_and_rerun(spec_file, tmp_path_factory):
     """Sweep on a 2-worker LocalCluster, SIGKILL the driver once the first marker exists,
     rerun. Returns (sweep dir, files of the points complete at the kill, the seed directories
     left unfinished by the kill, stdout of the rerun)."""
-    out = tmp_path_factory.mktemp("killed") / "sweep"
     env = cli_env(tmp_path_factory)
-    cmd = jaxcrack("sweep", str(spec_file), "--out", str(out), "--workers", "2", "-q")
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    t0 = time.monotonic()
-    # kill once a point is complete and another one has a run directory (so there is a
-    # partial run to resume)
-    while proc.poll() is None and not (markers(out) and _unmarked_runs(out)):
-        if time.monotonic() - t0 > 400:
-            proc.kill()
-            pytest.fail("the sweep completed no point")
-        time.sleep(0.005)
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGKILL)
-    rc = proc.wait(timeout=60)
-    err = proc.stderr.read().decode()
-    proc.stderr.close()
-    assert rc == -signal.SIGKILL, (rc, err)
-    done = markers(out)
-    assert 1 <= len(done) < 4, done  # killed midway
-    kept = {m.parent.name: tree_state(m.parent) for m in done}
-    # the worker processes die with the driver; wait until none holds a run directory
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and _locked(out):
-        time.sleep(0.2)
-    partial = [d for d in _unmarked_runs(out) if rundir.read_manifest(d)["status"] != "finished"]
+    # The driver and its dask workers are killed together (a new session, killpg), as a crash
+    # would take them; a worker that outlived the driver could still finish the run that was
+    # meant to stay partial. The kill comes once a point is complete and another seed is
+    # running; if that seed still finished in between (tiny runs take milliseconds), the
+    # attempt is repeated in a fresh directory.
+    for _attempt in range(3):
+        out = tmp_path_factory.mktemp("killed") / "sweep"
+        cmd = jaxcrack("sweep", str(spec_file), "--out", str(out), "--workers", "2", "-q")
+        proc = subprocess.Popen(
+            cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True
+        )
+        t0 = time.monotonic()
+        while proc.poll() is None and not (markers(out) and _running_runs(out)):
+            if time.monotonic() - t0 > 400:
+                os.killpg(proc.pid, signal.SIGKILL)
+                pytest.fail("the sweep completed no point")
+            time.sleep(0.005)
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        rc = proc.wait(timeout=60)
+        err = proc.stderr.read().decode()
+        proc.stderr.close()
+        assert rc == -signal.SIGKILL, (rc, err)
+        done = markers(out)
+        assert 1 <= len(done) < 4, done  # killed midway
+        kept = {m.parent.name: tree_state(m.parent) for m in done}
+        # wait until no process holds a run directory
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and _locked(out):
+            time.sleep(0.2)
+        partial = [
+            d for d in _unmarked_runs(out) if rundir.read_manifest(d)["status"] != "finished"
+        ]
+        if partial:
+            break
     assert partial  # a run killed midway
     rerun = subprocess.run(cmd[:-1], env=env, capture_output=True, text=True, timeout=600)
     assert rerun.returncode == 0, rerun.stderr
@@ -279,6 +289,18 @@ def _unmarked_runs(sweep_dir):
         for d in sweep_dir.glob("points/*/seed-*")
         if (d / "run.json").is_file() and not (d.parent / "complete.json").exists()
     ]
+
+
+def _running_runs(sweep_dir):
+    """Unmarked seed directories whose run.json says the run is still going."""
+    out = []
+    for d in _unmarked_runs(sweep_dir):
+        try:
+            if rundir.read_manifest(d)["status"] == "running":
+                out.append(d)
+        except (OSError, ValueError):  # being written
+            continue
+    return out
 
 
 def _locked(sweep_dir):
