@@ -165,10 +165,15 @@ def main(argv=None):
         for s, r in runs.items():
             k = min(len(ref["cell"]), len(r["cell"]))
             same = (ref["cell"][:k] == r["cell"][:k]) & (ref["p_index"][:k] == r["p_index"][:k])
-            first_diff = (
-                None
-                if same.all() and len(ref["cell"]) == len(r["cell"])
-                else int(np.argmin(same) if not same.all() else k)
+            if same.all():
+                first_diff = None if len(ref["cell"]) == len(r["cell"]) else k
+            else:
+                first_diff = int(np.argmin(same))
+            common = k if first_diff is None else first_diff
+            margin_diff = (
+                float(np.max(np.abs(ref["margin"][:common] - r["margin"][:common])))
+                if common
+                else 0.0
             )
             rows[s] = dict(
                 events=int(len(r["cell"])),
@@ -180,13 +185,7 @@ def main(argv=None):
                 p_step_grad_evals=int(r["p_step_grad_evals"].sum()),
                 same_flips_as_reference=first_diff is None,
                 first_differing_event=first_diff,
-                max_margin_diff_common=float(
-                    np.max(
-                        np.abs(ref["margin"][: first_diff or k] - r["margin"][: first_diff or k])
-                    )
-                )
-                if (first_diff or k) > 0
-                else 0.0,
+                max_margin_diff_common=margin_diff,
                 bands=bands(r),
             )
             print(f"[{case}] {s}: {json.dumps(rows[s], indent=None)}", flush=True)

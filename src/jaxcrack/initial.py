@@ -88,8 +88,8 @@ def initial_crack(lattice: TriangularLattice, depth: float, y0: float | None = N
 def start_index(lattice, gamma_b, params, start):
     """Grid index to start from, shared by all lanes (the earliest lane's onset minus one)."""
     K, G, nu, dp = (float(params.K), float(params.G), params.nu, float(params.dp))
-    gmin = analytic.surface_gamma_min(lattice, gamma_b)
     gmin_all = np.min(gamma_b[:, lattice.top_cells], axis=1)
+    gmin = float(np.min(gmin_all))
     drive = float(analytic.max_invasion_drive(K, G, nu))
     if np.any(drive < gmin_all):
         g_need = float(np.max(gmin_all))

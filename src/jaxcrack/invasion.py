@@ -416,6 +416,8 @@ def _converged(r) -> bool:
 
 
 def _run(lattice, gamma_b, params, options: RunOptions, *, batched, progress, **inputs):
+    if isinstance(params, Params) and is_concrete(params):
+        warn_gamma_range(gamma_b, params.dgamma)
     runner = Runner(
         lattice,
         gamma_b if batched else gamma_b[0],
@@ -517,8 +519,6 @@ def simulate(
         snapshot_every, on_nonconvergence, start,
     )  # fmt: skip
     g = check_gamma(gamma, lattice) if isinstance(lattice, TriangularLattice) else gamma
-    if isinstance(params, Params) and is_concrete(params):
-        warn_gamma_range(g, params.dgamma)
     return _run(
         lattice,
         np.asarray(g)[None],
@@ -572,8 +572,6 @@ def simulate_batch(
         if isinstance(lattice, TriangularLattice)
         else gammas
     )
-    if isinstance(params, Params) and is_concrete(params):
-        warn_gamma_range(g, params.dgamma)
     return _run(
         lattice,
         np.asarray(g),
