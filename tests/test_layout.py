@@ -23,8 +23,17 @@ LAYERS = [
     ["step", "results", "initial"],
     # the driver and the sensitivities
     ["invasion", "sensitivity"],
-    # files, run directories, run loop, figures
-    ["files", "checkpoints", "rundir", "runloop", "plot"],
+    # files, run directories, run loop, figures, observed runs and their calibration
+    [
+        "files",
+        "checkpoints",
+        "rundir",
+        "runloop",
+        "plot",
+        "observation",
+        "teacher_forcing",
+        "calibrate",
+    ],
     # configuration, sweeps, command line
     [
         "config",

@@ -8,7 +8,7 @@ The modules and their layers are described in docs/architecture.md; this file on
 the public names.
 """
 
-from . import analytic, observables, sensitivity
+from . import analytic, calibrate, observables, observation, sensitivity
 from ._version import __version__
 from .contract import RelaxInfo
 from .disorder import random_gamma
@@ -29,6 +29,8 @@ __all__ = [
     "analytic",
     "observables",
     "sensitivity",
+    "observation",
+    "calibrate",
     "TriangularLattice",
     "Params",
     "random_gamma",

@@ -1,5 +1,5 @@
-"""The ``jaxcrack`` command line: ``run``, ``resume``, ``plot``, ``info``, ``demo``, ``sweep`` and
-``summarize``.
+"""The ``jaxcrack`` command line: ``run``, ``resume``, ``plot``, ``info``, ``demo``, ``sweep``,
+``summarize`` and ``calibrate``.
 
 Exit codes: 0 success; 2 invalid input (the message names the parameter), including a run
 directory that cannot be used as asked; 1 a failed run (the message names the event and the
@@ -545,6 +545,39 @@ def cmd_summarize(args) -> int:
 _NEGATIVE_NUMBER = re.compile(r"-(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?|-inf|-nan", re.IGNORECASE)
 
 
+def cmd_calibrate(args) -> int:
+    formats = _formats(args.formats)
+    from .calibrate import CALIBRATION_FILE, fit_dir
+
+    cal, _, written = fit_dir(
+        args.dir,
+        args.K0,
+        args.G0,
+        out=args.out,
+        profile_n=args.profile,
+        figure=not args.no_figure,
+        formats=formats,
+        fit_dgamma=args.fit_dgamma,
+        dgamma0=args.dgamma0,
+        n_events=args.events,
+        solver=args.solver,
+        max_iter=args.max_iter,
+        progress=args.progress,
+    )
+    if args.json:
+        print(json.dumps(json.loads(Path(written[0]).read_text()), indent=2))
+        return 0 if cal.converged else 1
+    print(cal.summary(title=f"calibration of {args.dir}"))
+    print(f"wrote {', '.join(str(f) for f in written)}")
+    if not cal.converged:
+        print(
+            f"jaxcrack calibrate: warning: not converged ({cal.message}); see {CALIBRATION_FILE}",
+            file=sys.stderr,
+        )
+        return 1
+    return 0
+
+
 def _join_negative_values(argv: list[str]) -> list[str]:
     """``--dp -1e-6`` as ``--dp=-1e-6``: argparse takes a value that starts with '-' and is
     not a plain decimal for an option, so the range check would never see it."""
@@ -574,6 +607,7 @@ def main(argv=None) -> int:
         "demo": cmd_demo,
         "sweep": cmd_sweep,
         "summarize": cmd_summarize,
+        "calibrate": cmd_calibrate,
     }
     try:
         _setup_jax()  # every command works in float64 (the sweep specs compute onset pressures)

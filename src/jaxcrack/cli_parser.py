@@ -190,6 +190,39 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--movie", action="store_true", help="also an animated GIF of the snapshots")
     add_output_options(d)
 
+    c = sub.add_parser(
+        "calibrate",
+        help="fit K and G (optionally dgamma) to an observed run",
+        description=(
+            "Fit theta = (log K, log G) to the flips of the run in RUN_DIR (a jaxcrack run, or "
+            "the hand-written observation.json format of docs/calibration.md) by "
+            "Levenberg-Marquardt on the exact implicit derivatives of the next-event pressures "
+            "(teacher forcing: the observed flips are replayed). Prints the estimate with its "
+            "standard errors and writes calibration.json and the figure calibration.png/.pdf "
+            "(misfit contours with the error ellipses, residuals per event)."
+        ),
+    )
+    c.add_argument("dir", metavar="RUN_DIR", help="run directory")
+    c.add_argument("--K0", type=float, required=True, help="start value of K (> 0)")
+    c.add_argument("--G0", type=float, required=True, help="start value of G (> 0)")
+    c.add_argument(
+        "--fit-dgamma",
+        action="store_true",
+        help="also fit dgamma (the normalised disorder (gamma - 1)/dgamma is taken as known)",
+    )
+    c.add_argument("--dgamma0", type=float, default=None, help="start value of dgamma")
+    c.add_argument("--events", type=int, default=None, help="use only the first N flips")
+    c.add_argument("--out", "-o", metavar="DIR", help="folder for the outputs [RUN_DIR]")
+    c.add_argument(
+        "--profile", type=int, default=7, help="misfit profile on an N x N grid, 0 for none [7]"
+    )
+    c.add_argument("--max-iter", type=int, default=30, help="Levenberg-Marquardt iterations [30]")
+    c.add_argument("--solver", default="auto", help="relaxation solver [auto]")
+    c.add_argument("--formats", default="png,pdf", help="figure formats [png,pdf]")
+    c.add_argument("--no-figure", action="store_true", help="write calibration.json only")
+    c.add_argument("--json", action="store_true", help="print the record as JSON")
+    c.add_argument("--progress", action="store_true", help="progress bars on stderr")
+
     w = sub.add_parser(
         "sweep",
         help="run a parameter sweep (grid or list of points) on dask",

@@ -9,6 +9,8 @@
 - :func:`save_snapshot_frames`, :func:`save_snapshot_movie`: every snapshot of a run as a
   numbered PNG frame sequence, and as an animated GIF (Pillow, which matplotlib already needs).
 - :func:`save_run_figures`: all of the above for one result (``jaxcrack plot`` and ``demo``).
+- :func:`plot_calibration`: the misfit contours of a calibration with the estimate and its
+  error ellipses, and the residuals of the leading events (:mod:`jaxcrack.calibrate`).
 - :func:`save_figure`: write a figure as PNG and PDF.
 
 Only the object-oriented matplotlib API is used (:class:`matplotlib.figure.Figure`); importing this
@@ -40,6 +42,7 @@ __all__ = [
     "save_snapshot_movie",
     "save_run_figures",
     "onset_reduced_pressure",
+    "plot_calibration",
     "save_figure",
     "new_axes",
     "first_per_x0",
@@ -509,6 +512,63 @@ def save_run_figures(
     if movie and final is not None:
         written.append(save_snapshot_movie(result, folder / "snapshots.gif", scale=scale))
     return written
+
+
+def _ellipse(center, cov, delta_chi2, n=200):
+    """``(n, 2)`` points of ``x^T cov^-1 x = delta_chi2`` around ``center``."""
+    t = np.linspace(0.0, 2.0 * math.pi, n)
+    L = np.linalg.cholesky(cov)
+    return center + math.sqrt(delta_chi2) * (np.stack([np.cos(t), np.sin(t)], 1) @ L.T)
+
+
+def plot_calibration(cal, profile=None, *, truth=None):
+    """A calibration (:class:`jaxcrack.calibrate.Calibration`) in two panels.
+
+    Left: ``chi2 - chi2_min`` of the misfit ``profile`` (:func:`jaxcrack.calibrate.
+    misfit_profile`, if given) in ``(log10 K, log10 G)`` at the levels of the 68, 95 and 99.7 %
+    joint regions of two parameters (2.30, 6.18, 11.8), the estimate and the same regions of
+    its covariance (ellipses; where they match the contours the quadratic model holds), and
+    ``truth = (K, G)`` if known. Right: the residual of each leading event in units of ``dp``,
+    ``(p_pred - (p_obs - dp/2))/dp``, against the event index; an exact model stays inside the
+    quantisation band ``[-1/2, 1/2]``.
+    """
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10.0, 4.2), layout="constrained")
+    ax, ar = fig.subplots(1, 2)
+    ln10 = math.log(10.0)
+    c = np.asarray(cal.theta[:2]) / ln10
+    C = np.asarray(cal.cov[:2, :2]) / ln10**2
+    levels = (2.30, 6.18, 11.8)
+    if profile is not None:
+        chi2 = np.asarray(profile["chi2"], dtype=np.float64)
+        X, Y = np.meshgrid(np.asarray(profile["log_K"]) / ln10, np.asarray(profile["log_G"]) / ln10)
+        cs = ax.contour(X, Y, (chi2 - np.nanmin(chi2)).T, levels=levels, colors="0.3")
+        ax.clabel(cs, fmt={lv: f"{lv:g}" for lv in levels}, fontsize=7)
+    for lv, style in zip(levels[:2], ("-", "--"), strict=True):
+        e = _ellipse(c, C, lv)
+        ax.plot(e[:, 0], e[:, 1], style, color="C0", lw=1.2)
+    ax.plot(*c, "o", color="C0", label="estimate (68/95 % ellipses)")
+    if truth is not None:
+        ax.plot(math.log10(truth[0]), math.log10(truth[1]), "x", color="C3", ms=9, label="truth")
+    ax.set_xlabel(r"$\log_{10}\tilde K$")
+    ax.set_ylabel(r"$\log_{10}\tilde G$")
+    ax.ticklabel_format(useOffset=False)
+    ax.legend(fontsize=8, loc="best")
+    ax.set_title(rf"$\chi^2$ = {cal.chi2:.3g}, {cal.dof} dof", fontsize=9)
+    res = (np.asarray(cal.p_pred) - np.asarray(cal.p_obs) + 0.5 * cal.dp) / cal.dp
+    ev = np.asarray(cal.events)
+    ar.axhspan(-0.5, 0.5, color="0.9", label="quantisation interval")
+    for kind, mk in (("onset", "s"), ("drying", "o"), ("rewetting", "^")):
+        sel = np.array([k == kind for k in cal.kinds], dtype=bool)
+        if np.any(sel):
+            ar.plot(ev[sel], res[sel], mk, ms=4, ls="none", label=kind)
+    ar.axhline(0.0, color="0.5", lw=0.8)
+    ar.set_xlabel("event index")
+    ar.set_ylabel(r"$(p^*_{\rm pred} - p_{\rm obs} + dp/2)\,/\,dp$")
+    ar.legend(fontsize=8, loc="best")
+    ar.set_title(f"{len(ev)} leading events of {cal.n_events} flips", fontsize=9)
+    return fig
 
 
 def save_figure(fig, path_without_ext, formats=("png", "pdf"), *, dpi: int = 150) -> list[Path]:
