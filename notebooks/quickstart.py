@@ -6,7 +6,7 @@
 #       extension: .py
 #       format_name: percent
 #       format_version: '1.3'
-#       jupytext_version: 1.19.7
+#       jupytext_version: 1.19.8
 #   kernelspec:
 #     display_name: Python 3
 #     language: python
@@ -30,7 +30,8 @@
 # 2. runs a small crack-like case and a small IP-like case,
 # 3. plots both in the style of the paper's Figs. 2 and 3,
 # 4. compares the first flip with the analytic onset pressure,
-# 5. saves a run to a directory and loads it back.
+# 5. saves a run to a directory and loads it back,
+# 6. differentiates event pressures in K and G, and recovers K and G from a run (calibration).
 #
 # Everything is in the paper's scaled units (pressures in `p_gamma`, lengths in cell edges).
 # The lattice is `N x N` vertices; set the environment variable `JAXCRACK_NOTEBOOK_N` to change
@@ -232,3 +233,33 @@ print(
 # Next steps: `jaxcrack demo --out demo_out` runs the README's demo (24 x 24) from the shell,
 # `jaxcrack run --help` lists every option, and `jaxcrack plot DIR --movie` makes an animated
 # GIF of a run's snapshots.
+
+# %% [markdown]
+# ## 8. Calibration: recover K and G from an observed run
+#
+# `jaxcrack.calibrate` solves the inverse problem: given the flips of a run (which cell, at
+# which grid pressure), which `K` and `G` explain them? Each *leading* event (the first flip at
+# a new pressure) is predicted from the observed state before it, with the exact derivative of
+# the predicted pressure in `(log K, log G)`; the observed pressure is known only to within one
+# grid step `dp`, which sets the error model. Here an IP-like run with known `(K, G)` and a fine
+# `dp` is fitted from a start that is a factor 3 off in both. docs/calibration.md has the
+# method and the measured accuracy.
+
+# %%
+from jaxcrack import calibrate, observation
+
+Kt, Gt, dgt = 1e4, 1e3, 1e-2
+truth_run = jc.simulate(
+    lat,
+    jc.random_gamma(1, lat, dgt),
+    jc.Params(Kt, Gt, dgt, dp=dgt / 500 / 100),
+    max_events=min(40, lat.num_cells // 3),
+    progress=False,
+)
+obs = observation.from_result(truth_run)
+cal = calibrate.fit(obs, 3 * Kt, Gt / 3)
+print(cal.summary(title="IP-like run"))
+for name, est, se, true in zip(cal.names, cal.theta, cal.stderr, np.log([Kt, Gt]), strict=True):
+    print(f"{name}: estimate - truth = {est - true:+.2e} = {(est - true) / se:+.2f} std. errors")
+fig = plot.plot_calibration(cal, truth=(Kt, Gt))
+fig

@@ -139,3 +139,13 @@ def test_bad_input_is_refused_with_the_problem_named(ip_run, capsys):
         calibrate.fit(obs, K, G, fit_dgamma=True)
     assert main(["calibrate", str(ip_run and "/nonexistent"), "--K0", "1e4", "--G0", "1e3"]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_dgamma_is_fitted_when_the_normalised_disorder_is_known(ip_run):
+    obs = observation.from_result(ip_run).head(20)
+    K, G, dg = IP
+    cal = calibrate.fit(obs, 1.3 * K, G / 1.3, fit_dgamma=True, dgamma0=1.2 * dg)
+    assert cal.converged and cal.names == ("log_K", "log_G", "log_dgamma")
+    z = (cal.theta - np.log([K, G, dg])) / cal.stderr
+    assert np.all(np.abs(z) < 3), z
+    assert abs(cal.dgamma / dg - 1) < 1e-3

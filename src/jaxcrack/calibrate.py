@@ -138,7 +138,8 @@ class Calibration:
         ident = self.identifiability()
         names = ("K", "G", "dgamma")[: len(self.names)]
         rows = [
-            f"{n:>10} = {v:.8g} +- {s:.3g}   ({name} = {math.exp(v):.8g}, relative error {s:.2%})"
+            f"{n:>10} = {v:.8g} +- {s:.3g}   ({name} = {math.exp(v):.8g} with a relative "
+            f"standard error of {s:.2g})"
             for n, v, s, name in zip(self.names, self.theta, self.stderr, names, strict=True)
         ]
         k = {kind: self.kinds.count(kind) for kind in ("onset", "drying", "rewetting")}
@@ -147,7 +148,8 @@ class Calibration:
             [f"{title}: {self.message}"]
             + rows
             + [
-                f"correlation(log K, log G) = {ident['corr_logK_logG']:.3f}; relative error of "
+                f"correlation(log K, log G) = {ident['corr_logK_logG']:.3f}; relative standard "
+                f"error of "
                 f"K + G {ident['rel_se_K_plus_G']:.3g}, of K - G {ident['rel_se_K_minus_G']:.3g}",
                 f"chi2 = {self.chi2:.4g} for {self.dof} dof (covariance scaled by "
                 f"{self.cov_scale:.3g}); {len(self.events)} leading events ({k['onset']} onset, "
