@@ -524,36 +524,36 @@ def _ellipse(center, cov, delta_chi2, n=200):
 def plot_calibration(cal, profile=None, *, truth=None):
     """A calibration (:class:`jaxcrack.calibrate.Calibration`) in two panels.
 
-    Left: ``chi2 - chi2_min`` of the misfit ``profile`` (:func:`jaxcrack.calibrate.
-    misfit_profile`, if given) in ``(log10 K, log10 G)`` at the levels of the 68, 95 and 99.7 %
-    joint regions of two parameters (2.30, 6.18, 11.8), the estimate and the same regions of
-    its covariance (ellipses; where they match the contours the quadratic model holds), and
-    ``truth = (K, G)`` if known. Right: the residual of each leading event in units of ``dp``,
-    ``(p_pred - (p_obs - dp/2))/dp``, against the event index; an exact model stays inside the
-    quantisation band ``[-1/2, 1/2]``.
+    Left: relative deviations ``ln(K/K_est)``, ``ln(G/G_est)`` from the estimate; ``chi2 -
+    chi2_min`` of the misfit ``profile`` (:func:`jaxcrack.calibrate.misfit_profile`, if given)
+    at the levels of the 68, 95 and 99.7 % joint regions of two parameters (2.30, 6.18, 11.8),
+    and the first two of these regions from the covariance (ellipses; where they match the
+    contours the quadratic model holds), with ``truth = (K, G)`` if known. Right: the residual
+    of each leading event in units of ``dp``, ``(p_pred - (p_obs - dp/2))/dp``, against the
+    event index; an exact model stays inside the quantisation band ``[-1/2, 1/2]``.
     """
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(10.0, 4.2), layout="constrained")
     ax, ar = fig.subplots(1, 2)
-    ln10 = math.log(10.0)
-    c = np.asarray(cal.theta[:2]) / ln10
-    C = np.asarray(cal.cov[:2, :2]) / ln10**2
+    c = np.asarray(cal.theta[:2], dtype=np.float64)
+    C = np.asarray(cal.cov[:2, :2], dtype=np.float64)
     levels = (2.30, 6.18, 11.8)
     if profile is not None:
         chi2 = np.asarray(profile["chi2"], dtype=np.float64)
-        X, Y = np.meshgrid(np.asarray(profile["log_K"]) / ln10, np.asarray(profile["log_G"]) / ln10)
+        X, Y = np.meshgrid(np.asarray(profile["log_K"]) - c[0], np.asarray(profile["log_G"]) - c[1])
         cs = ax.contour(X, Y, (chi2 - np.nanmin(chi2)).T, levels=levels, colors="0.3")
         ax.clabel(cs, fmt={lv: f"{lv:g}" for lv in levels}, fontsize=7)
     for lv, style in zip(levels[:2], ("-", "--"), strict=True):
-        e = _ellipse(c, C, lv)
+        e = _ellipse(np.zeros(2), C, lv)
         ax.plot(e[:, 0], e[:, 1], style, color="C0", lw=1.2)
-    ax.plot(*c, "o", color="C0", label="estimate (68/95 % ellipses)")
+    ax.plot(0.0, 0.0, "o", color="C0", label="estimate (68/95 % ellipses)")
     if truth is not None:
-        ax.plot(math.log10(truth[0]), math.log10(truth[1]), "x", color="C3", ms=9, label="truth")
-    ax.set_xlabel(r"$\log_{10}\tilde K$")
-    ax.set_ylabel(r"$\log_{10}\tilde G$")
-    ax.ticklabel_format(useOffset=False)
+        t = np.log(np.asarray(truth, dtype=np.float64)) - c
+        ax.plot(t[0], t[1], "x", color="C3", ms=9, label="truth")
+    ax.set_xlabel(rf"$\ln(\tilde K / \hat K)$,  $\hat K = {_tex_num(cal.K)}$")
+    ax.set_ylabel(rf"$\ln(\tilde G / \hat G)$,  $\hat G = {_tex_num(cal.G)}$")
+    ax.ticklabel_format(style="sci", scilimits=(-2, 2))
     ax.legend(fontsize=8, loc="best")
     ax.set_title(rf"$\chi^2$ = {cal.chi2:.3g}, {cal.dof} dof", fontsize=9)
     res = (np.asarray(cal.p_pred) - np.asarray(cal.p_obs) + 0.5 * cal.dp) / cal.dp
