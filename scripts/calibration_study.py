@@ -74,7 +74,7 @@ def _record(case, fine, n, cal, truth, sim_s):
 def _figure(records):
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(10.0, 4.0), layout="constrained")
+    fig = Figure(figsize=(12.0, 4.0), layout="constrained")
     axes = fig.subplots(1, 2, sharey=True)
     for ax, name in zip(axes, ("logK", "logG"), strict=True):
         for (case, fine), mk in zip(
@@ -104,7 +104,8 @@ def _figure(records):
         ax.set_xlabel("leading events used")
         ax.set_title(rf"$\log \tilde {name[-1]}$", fontsize=10)
     axes[0].set_ylabel("error and standard error (log units)")
-    axes[1].legend(fontsize=6, loc="upper right")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside right upper", fontsize=7)
     return fig
 
 
