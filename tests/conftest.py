@@ -31,21 +31,28 @@ jax.config.update(
 )
 
 # With pytest-xdist (--dist loadfile: a module's tests, and so its module-scoped fixtures, stay
-# on one worker) the modules are handed out in collection order; the long ones go first so
-# that no worker is left with a long module at the end. Serial runs get the same order.
+# on one worker) the modules are handed out in collection order (pyproject passes
+# --no-loadscope-reorder: xdist would otherwise hand out the modules with the most tests first,
+# leaving the long one- and two-test subprocess modules for the end); the long ones go first,
+# longest first (cold-cache seconds measured on 2 cores), so that no worker is left with a long
+# module at the end. Serial runs get the same order.
 _FIRST = (
-    "test_solver_contract.py",
     "test_solver_simulate.py",
-    "test_invasion.py",
-    "test_bench.py",
-    "test_sharding.py",
+    "test_calibrate.py",
+    "test_solver_contract.py",
+    "test_sensitivity.py",
     "test_notebook.py",
+    "test_invasion.py",
+    "test_relax.py",
+    "test_sharding.py",
+    "test_energy.py",
     "test_sweep.py",
     "test_cli.py",
-    "test_relax.py",
-    "test_sensitivity.py",
+    "test_bench.py",
     "test_precond.py",
-    "test_energy.py",
+    "test_resume.py",
+    "test_relax_descent.py",
+    "test_rundir_safety.py",
 )
 
 

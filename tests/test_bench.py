@@ -78,6 +78,14 @@ def _pick_solvers():
     return picked or solvers[:2]
 
 
+# The harness treats every solver name alike; for the reference trajectory, the default row and
+# S4 the test takes plain L-BFGS (--reference-solver is there for this): "auto" calls SciPy from
+# its compiled programs, so the persistent cache cannot hold them and the subprocess compiled
+# each afresh (~35 s in all); plain L-BFGS's programs compile in a few seconds and are cached.
+REFERENCE_SOLVER = "lbfgs"
+S4_SOLVER = "lbfgs"
+
+
 def test_bench_quick(tmp_path):
     solvers = _pick_solvers()
     out = tmp_path / "bench.json"
@@ -92,8 +100,10 @@ def test_bench_quick(tmp_path):
         "S1,S4,micro",
         "--solvers",
         ",".join(solvers),
+        "--reference-solver",
+        REFERENCE_SOLVER,
         "--s4-solvers",
-        "auto",
+        S4_SOLVER,
         "--out",
         str(out),
         "--markdown",
@@ -112,7 +122,7 @@ def test_bench_quick(tmp_path):
         assert key in s1["reference"], key
     assert s1["reference"]["events"] >= 1
     assert set(solvers) <= set(s1["solvers"])
-    assert s1["default_solver"] in s1["solvers"]
+    assert s1["default_solver"] == REFERENCE_SOLVER and s1["default_solver"] in s1["solvers"]
     for name, row in s1["solvers"].items():
         assert row["error"] is None, (name, row["error"])
         for col in SOLVER_COLUMNS:
@@ -128,7 +138,7 @@ def test_bench_quick(tmp_path):
         for key in ("grad_evals_ratio", "wall_speedup", "accuracy_default", "accuracy_baseline"):
             assert r[key] is not None, key
 
-    s4 = res["scenarios"]["S4"]["solvers"]["auto"]
+    s4 = res["scenarios"]["S4"]["solvers"][S4_SOLVER]
     assert s4["error"] is None, s4["error"]
     for col in S4_COLUMNS:
         assert s4.get(col) is not None, col

@@ -60,14 +60,17 @@ def test_psd_projection_equals_the_hessian_where_the_energy_is_convex():
     prm = jc.Params(1e4, 1e3, 1e-2)
     x = full_to_free(lat, analytic.uniaxial_displacement(lat, 1.0, 1e4, 1e3))
     phi = jnp.zeros(lat.num_cells)
-    H = jax.hessian(lambda x: mechanical_energy(lat, free_to_full(lat, x), phi, 1.0, prm))(x)
-    K = _dense(lat, hess_blocks(lat, prm)(x))
+    # Compiled: op-by-op, the Hessian traces would compile every primitive separately.
+    H = jax.jit(jax.hessian(lambda x: mechanical_energy(lat, free_to_full(lat, x), phi, 1.0, prm)))(
+        x
+    )
+    K = _dense(lat, jax.jit(hess_blocks(lat, prm))(x))
     np.testing.assert_allclose(K, np.asarray(H), atol=1e-8 * np.max(np.abs(K)))
 
 
 def test_jit_and_vmap():
     lat, prm, x = _state(4, 4)
-    k = hess_blocks(lat, prm)(x)
+    k = jax.jit(hess_blocks(lat, prm))(x)  # the input; the eager path under test is y0's
     g = jnp.asarray(np.random.default_rng(1).normal(size=(3, x.shape[0])))
     f = jax.jit(lambda k: blockchol.factorize(lat, k, RIDGE))(k)
     ys = jax.vmap(lambda g: blockchol.apply_inverse(lat, f, g))(g)

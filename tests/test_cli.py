@@ -271,8 +271,9 @@ def test_demo(tmp_path, tmp_path_factory, capsys):
         assert (out / "figures" / f"{name}.pdf").read_bytes()[:4] == b"%PDF"
     assert jc.load_run(out).n_events == 4
     assert rundir.read_manifest(out)["label"] == "demo"
-    # running the demo again replaces its own directory, never another run's
-    assert cli.main([*args, "--formats", "png", "-q"]) == 0
+    # running the demo again replaces its own directory, never another run's (the solver of
+    # the first run: its compiled step comes from the persistent cache)
+    assert cli.main([*args, "--solver", "lbfgs", "--formats", "png", "-q"]) == 0
     other = tmp_path / "other"
     shutil.copytree(out, other)
     m = json.loads((other / "run.json").read_text())

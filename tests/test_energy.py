@@ -1,3 +1,5 @@
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -63,8 +65,13 @@ def test_uniform_state_energy_matches_eq_Ua(nu):
     gamma = jnp.ones(lat.num_cells)
     Ua = analytic.U_a(p, K, G, nu)
     expect = lat.num_cells * lat.dV * (analytic.fe_uniaxial(p, K, G, nu) + p * (1 + Ua))
-    assert np.isclose(jc.energy(lat, u, phi, p, gamma, prm), expect, rtol=1e-13)
-    g = jax.grad(jc.mechanical_energy, argnums=1)(lat, u, phi, p, prm)
+    e, g = jax.jit(
+        lambda u: (
+            jc.energy(lat, u, phi, p, gamma, prm),
+            jax.grad(jc.mechanical_energy, argnums=1)(lat, u, phi, p, prm),
+        )
+    )(u)
+    assert np.isclose(e, expect, rtol=1e-13)
     g = jnp.where(jnp.asarray(lat.fixed_vertices)[:, None], 0, g)
     assert float(jnp.max(jnp.abs(g))) < 1e-12
 
@@ -78,10 +85,11 @@ def test_gradient_matches_central_differences(nu):
     gamma = jc.random_gamma(1, lat, 1e-3)
     u = analytic.uniaxial_displacement(lat, p, 1e4, 1e3, nu) + _field(lat, 0)
 
+    @jax.jit
     def f(u):
         return jc.energy(lat, u, phi, p, gamma, prm)
 
-    g = jax.grad(f)(u)
+    g = jax.jit(jax.grad(f))(u)
     h = 1e-7
     free = np.flatnonzero(~lat.fixed_vertices)
     rng = np.random.default_rng(0)
@@ -216,7 +224,9 @@ def test_corner_invariants_match_shape_gradients(nx, ny):
 def test_value_and_grad_equal_plain_autodiff(nx, ny, nu):
     lat, prm, p, u, phi = _case(nx, ny, 1, nu)
     new = jax.jit(jax.value_and_grad(lambda u: jc.mechanical_energy(lat, u, phi, p, prm)))
-    ref = jax.value_and_grad(lambda u: mechanics.mechanical_energy_autodiff(lat, u, phi, p, prm))
+    ref = jax.jit(
+        jax.value_and_grad(lambda u: mechanics.mechanical_energy_autodiff(lat, u, phi, p, prm))
+    )
     (v1, g1), (v0, g0) = new(u), ref(u)
     assert abs(float(v1 - v0)) <= 1e-13 * abs(float(v0))
     assert _rel(g1, g0) <= 1e-13
@@ -237,13 +247,20 @@ def test_hvp_and_hessian_equal_plain_autodiff(nu):
     fnew = lambda u: jc.mechanical_energy(lat, u, phi, p, prm)  # noqa: E731
     fold = lambda u: mechanics.mechanical_energy_autodiff(lat, u, phi, p, prm)  # noqa: E731
     v = _field(lat, 3, 1.0)
-    h1 = jax.jit(lambda u, v: jax.jvp(jax.grad(fnew), (u,), (v,))[1])(u, v)
-    h0 = jax.jvp(jax.grad(fold), (u,), (v,))[1]
+
+    # One compiled program (op-by-op dispatch would compile every primitive of the four
+    # second-derivative traces separately).
+    @jax.jit
+    def second_derivatives(u, v):
+        h1 = jax.jvp(jax.grad(fnew), (u,), (v,))[1]
+        h0 = jax.jvp(jax.grad(fold), (u,), (v,))[1]
+        # reverse over reverse, and the full Hessian (forward over reverse) of a 4x4 lattice
+        r1 = jax.grad(lambda u: jnp.vdot(jax.grad(fnew)(u), v))(u)
+        return h1, h0, r1, jax.hessian(fnew)(u), jax.hessian(fold)(u)
+
+    h1, h0, r1, H1, H0 = second_derivatives(u, v)
     assert _rel(h1, h0) <= 1e-12
-    # reverse over reverse, and the full Hessian (forward over reverse) of a 4x4 lattice
-    r1 = jax.grad(lambda u: jnp.vdot(jax.grad(fnew)(u), v))(u)
     assert _rel(r1, h0) <= 1e-12
-    H1, H0 = jax.hessian(fnew)(u), jax.hessian(fold)(u)
     assert _rel(H1, H0) <= 1e-12
     H = np.asarray(H1).reshape(2 * lat.num_vertices, -1)
     assert np.allclose(H, H.T, rtol=0, atol=1e-12 * np.abs(H).max())
@@ -261,19 +278,24 @@ def test_derivatives_in_phi_p_K_G_equal_plain_autodiff():
 
     fnew, fold = make(jc.mechanical_energy), make(mechanics.mechanical_energy_autodiff)
     args = (u, phi, p, 1e4, 1e3)
-    g1 = jax.grad(fnew, argnums=(0, 1, 2, 3, 4))(*args)
-    g0 = jax.grad(fold, argnums=(0, 1, 2, 3, 4))(*args)
+    w = _field(lat, 5, 1.0)
+
+    # One compiled program per energy (op-by-op dispatch would compile every primitive).
+    @functools.partial(jax.jit, static_argnums=0)
+    def derivatives(fn, args, w):
+        u, phi, p, K, G = args
+        g = jax.grad(fn, argnums=(0, 1, 2, 3, 4))(*args)
+        # d(grad_u)/d(p, K, G) by forward mode, as sensitivity.py uses it
+        t = [jax.jacfwd(jax.grad(fn), argnums=k)(*args) for k in (2, 3, 4)]
+        # and through jax.vjp of the gradient in K (reverse over reverse)
+        k = jax.grad(lambda K: jnp.vdot(jax.grad(fn)(u, phi, p, K, G), w))(K)
+        return g, t, k
+
+    (g1, t1, k1), (g0, t0, k0) = derivatives(fnew, args, w), derivatives(fold, args, w)
     for a, b in zip(g1, g0, strict=True):
         assert _rel(a, b) <= 1e-13
-    # d(grad_u)/d(p, K, G) by forward mode, as sensitivity.py uses it
-    for k in (2, 3, 4):
-        t1 = jax.jacfwd(jax.grad(fnew), argnums=k)(*args)
-        t0 = jax.jacfwd(jax.grad(fold), argnums=k)(*args)
-        assert _rel(t1, t0) <= 1e-12
-    # and through jax.vjp of the gradient in K (reverse over reverse)
-    w = _field(lat, 5, 1.0)
-    k1 = jax.grad(lambda K: jnp.vdot(jax.grad(fnew)(u, phi, p, K, 1e3), w))(1e4)
-    k0 = jax.grad(lambda K: jnp.vdot(jax.grad(fold)(u, phi, p, K, 1e3), w))(1e4)
+    for a, b in zip(t1, t0, strict=True):
+        assert _rel(a, b) <= 1e-12
     assert np.isclose(k1, k0, rtol=1e-12)
 
 

@@ -61,15 +61,18 @@ def test_initial_phi_values_are_checked():
 # A nearly rigid lattice: strains ~ sqrt(p/K) ~ 1e-3.5 move margins by far less than the
 # 3 dgamma by which p is set off the gamma range, so the flip rule reduces to p vs gamma_m.
 RIGID = jc.Params(1e7, 1e6, 1e-3, dp=1e-4)
+# The driver's handling of the initial dry region does not depend on the solver, and the
+# minimum of this convex, nearly rigid case is unique: plain L-BFGS, whose compiled step (and
+# start relaxation) the persistent cache holds (the default "auto" calls SciPy from the step
+# and compiles afresh in every process).
+RIGID_RUN = dict(start="zero", solver="lbfgs", progress=False)
 
 
 def test_rigid_crack_heals_below_every_gamma():
     g = jc.random_gamma(1, LAT, RIGID.dgamma)
     phi0 = initial_crack(LAT, 0.5 * LAT.H)
     p = 1.0 - 3 * RIGID.dgamma
-    res = jc.simulate(
-        LAT, g, RIGID, initial_phi=phi0, start="zero", p_start=p, p_max=p, progress=False
-    )
+    res = jc.simulate(LAT, g, RIGID, initial_phi=phi0, p_start=p, p_max=p, **RIGID_RUN)
     assert res.stop_reason == "p_max"
     assert res.n_events == int(phi0.sum())
     assert np.all(res.events.dry == 0)  # every flip re-wets a crack cell
@@ -82,9 +85,7 @@ def test_rigid_crack_grows_above_every_gamma():
     g = jc.random_gamma(2, LAT, RIGID.dgamma)
     phi0 = initial_crack(LAT, 0.5 * LAT.H)
     p = 1.0 + 3 * RIGID.dgamma
-    res = jc.simulate(
-        LAT, g, RIGID, initial_phi=phi0, start="zero", p_start=p, p_max=p, progress=False
-    )
+    res = jc.simulate(LAT, g, RIGID, initial_phi=phi0, p_start=p, p_max=p, **RIGID_RUN)
     assert res.stop_reason == "all_dry"
     assert np.all(res.events.dry == 1)
     assert res.n_events == LAT.num_cells - int(phi0.sum())

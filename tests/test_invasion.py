@@ -40,7 +40,7 @@ def test_G0_flip_order_is_invasion_percolation_order():
 
 
 def test_onset_start_equals_stepping_from_zero():
-    lat = jc.TriangularLattice(5, 5)
+    lat = jc.TriangularLattice(6, 6)  # that of the other default-option runs here: one compile
     prm = jc.Params(1e4, 1e3, 0.1, dp=0.02)
     gamma = jc.random_gamma(1, lat, 0.1)
     a = jc.simulate(lat, gamma, prm, max_events=15, progress=False)
@@ -144,7 +144,7 @@ def test_observables_and_snapshots_consistent():
 
 
 def test_no_retrace_when_cells_flip():
-    lat = jc.TriangularLattice(5, 5)
+    lat = jc.TriangularLattice(6, 6)
     prm = jc.Params(1e4, 1e3, 1e-3)
     jc.simulate(lat, jc.random_gamma(0, lat, 1e-3), prm, max_events=6, progress=False)
     opts = jc.RelaxOptions("auto", jc.relax.__kwdefaults__["gtol"], None)
@@ -190,9 +190,16 @@ def test_nonfinite_relaxation_stops_with_error(monkeypatch):
     # tests' compiled steps.
     for name in ("compiled_advance", "compiled_relax"):
         monkeypatch.setattr(invasion, name, functools.cache(getattr(step, name).__wrapped__))
+    # The check is the driver's, whatever the solver: plain L-BFGS compiles fastest.
     with pytest.raises(FloatingPointError, match="event 1"):
         jc.simulate(
-            lat, jc.random_gamma(0, lat, 1e-3), prm, max_events=5, gtol=1.01e-9, progress=False
+            lat,
+            jc.random_gamma(0, lat, 1e-3),
+            prm,
+            max_events=5,
+            gtol=1.01e-9,
+            solver="lbfgs",
+            progress=False,
         )
 
 

@@ -38,5 +38,6 @@ def test_notebook_executes_at_a_small_size(tmp_path, monkeypatch):
     assert "6 x 6 vertices, 60 cells" in text
     assert "crack-like" in text and "IP-like" in text and "analytic p_c" in text
     assert "IP-like run: step below" in text  # the calibration converged
-    images = [o for o in outputs if o.output_type == "display_data" and "image/png" in o.data]
+    shown = ("display_data", "execute_result")  # pyplot figures, and a Figure as a cell's value
+    images = [o for o in outputs if o.output_type in shown and "image/png" in o.data]
     assert len(images) == 4  # snapshots, drying curves, Delta X, calibration

@@ -1,3 +1,5 @@
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -22,22 +24,35 @@ def test_symbol_is_exact_uniform_hessian_and_inverse_inverts(nx, ny, nu):
     K, G, p = 1e4, 1e3, 1.0
     prm = jc.Params(K, G, 1e-3, nu=nu)
     x0 = analytic.uniaxial_displacement(lat, p, K, G, nu)[: lat.num_free_vertices].reshape(-1)
-    hvp = _hvp(lat, prm, x0, jnp.zeros(lat.num_cells), p)
-    H = precond.uniform_gradient_hessian(lat, p, prm)
     v = jax.random.normal(jax.random.key(0), x0.shape)
-    hv = hvp(v)
-    assert np.max(np.abs(precond.apply_operator(lat, H, v) - hv)) < 1e-12 * np.max(np.abs(hv))
-    fac = precond.factorize(lat, H, ridge=0.0)
-    assert np.max(np.abs(precond.apply_inverse(lat, fac, hv) - v)) < 1e-10
+
+    # One compiled program per case (op-by-op dispatch would compile every primitive anew).
+    @jax.jit
+    def apply_both(x0, v):
+        hv = _hvp(lat, prm, x0, jnp.zeros(lat.num_cells), p)(v)
+        H = precond.uniform_gradient_hessian(lat, p, prm)
+        fac = precond.factorize(lat, H, ridge=0.0)
+        return hv, precond.apply_operator(lat, H, v), precond.apply_inverse(lat, fac, hv)
+
+    hv, Hv, v_back = apply_both(x0, v)
+    assert np.max(np.abs(Hv - hv)) < 1e-12 * np.max(np.abs(hv))
+    assert np.max(np.abs(v_back - v)) < 1e-10
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _strip_operator(lat, u, prm, floor_weight):
+    """The strip-averaged per-cell H_D of ``u`` with ``floor_weight`` times the uniform-state
+    H_D at p = 1 as its floor, and that uniform H_D (one compiled program for both tests)."""
+    Hc = precond.cell_gradient_hessians(lat, u, prm)
+    Hu = precond.uniform_gradient_hessian(lat, 1.0, prm)
+    return precond.strip_average(lat, Hc, floor_weight * Hu), Hu
 
 
 def test_strip_average_of_uniform_cells_is_uniform_operator():
-    lat = jc.TriangularLattice(5, 6)
+    lat = jc.TriangularLattice(5, 5)
     prm = jc.Params(1e4, 1e3, 1e-3)
     u = analytic.uniaxial_displacement(lat, 1.0, 1e4, 1e3)
-    Hc = precond.cell_gradient_hessians(lat, u, prm)
-    Hu = precond.uniform_gradient_hessian(lat, 1.0, prm)
-    Hs = precond.strip_average(lat, Hc, 0.0 * Hu)
+    Hs, Hu = _strip_operator(lat, u, prm, 0.0)
     assert np.allclose(Hs, Hu, rtol=1e-12, atol=1e-9)
 
 
@@ -47,10 +62,10 @@ def test_preconditioner_is_positive_definite_in_shear_band_regime():
     prm = jc.Params(1e3, 1e3, 1e-3)
     u = analytic.uniaxial_displacement(lat, 1.0, 1e3, 1e3)
     u = u + 3e-3 * jax.random.normal(jax.random.key(2), u.shape)
-    Hc = precond.cell_gradient_hessians(lat, u, prm)
-    Hs = precond.strip_average(lat, Hc, precond.uniform_gradient_hessian(lat, 1.0, prm))
+    Hs, _ = _strip_operator(lat, u, prm, 1.0)
     n = 2 * lat.num_free_vertices
-    P = np.stack([precond.apply_operator(lat, Hs, e) for e in np.eye(n)])
+    # Row k is P e_k: one vmapped, compiled application to every unit vector.
+    P = np.asarray(jax.jit(jax.vmap(lambda e: precond.apply_operator(lat, Hs, e)))(jnp.eye(n)))
     assert np.allclose(P, P.T, atol=1e-9 * np.abs(P).max())
     assert np.linalg.eigvalsh(0.5 * (P + P.T)).min() > 0
 
@@ -58,7 +73,9 @@ def test_preconditioner_is_positive_definite_in_shear_band_regime():
 def test_default_solver_reaches_plain_lbfgs_flip_sequence():
     """The default (preconditioned) solver reaches the same local minima as plain descent."""
     for K, G in ((1e4, 1e3), (1e5, 2e4)):
-        lat = jc.TriangularLattice(10, 10)
+        # The lattice of the suite's other default-option runs (test_invasion.py, test_io.py,
+        # test_plot.py): one compiled step where they run in one process.
+        lat = jc.TriangularLattice(6, 6)
         gamma = jc.random_gamma(4, lat, 1e-3)
         prm = jc.Params(K, G, 1e-3)
         a = jc.simulate(lat, gamma, prm, max_events=20, progress=False)

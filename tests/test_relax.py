@@ -6,6 +6,13 @@ import pytest
 import jaxcrack as jc
 from jaxcrack import analytic
 
+# tests/test_solver_contract.py relaxes every solver on this lattice with these options.
+CONTRACT_LAT = jc.TriangularLattice(6, 6)
+CONTRACT_OPTS = dict(gtol=1e-9, maxiter=3000)
+# One tight gtol for the relaxations on 5x5 below: one compiled default-solver relaxation for
+# all of them (it calls SciPy, so it compiles afresh in every process).
+GTOL = 1e-11
+
 
 def _perturbed_start(lat, p, K, G, nu, seed=1):
     ua = analytic.uniaxial_displacement(lat, p, K, G, nu)
@@ -17,10 +24,10 @@ def _perturbed_start(lat, p, K, G, nu, seed=1):
 @pytest.mark.parametrize("K,G,p", [(1e4, 1e3, 1.0), (1e5, 2e4, 1.002), (1e3, 1e3, 1.05)])
 def test_all_wet_relaxes_to_uniaxial_Ua(nu, K, G, p):
     """eq. (Ua): u_xx = U_a, u_yy = u_xy = 0 in every cell, to 1e-9 relative."""
-    lat = jc.TriangularLattice(6, 6)
+    lat = jc.TriangularLattice(5, 5)
     prm = jc.Params(K, G, 1e-3, nu=nu)
     ua, u0 = _perturbed_start(lat, p, K, G, nu)
-    u, info = jc.relax(lat, u0, jnp.zeros(lat.num_cells), p, prm, gtol=1e-11)
+    u, info = jc.relax(lat, u0, jnp.zeros(lat.num_cells), p, prm, gtol=GTOL)
     assert bool(info.converged)
     Ua = float(analytic.U_a(p, K, G, nu))
     U = jc.strain(lat, u)
@@ -44,14 +51,16 @@ def test_all_wet_relaxes_to_uniaxial_Ua(nu, K, G, p):
     ],
 )
 def test_solvers_agree_after_a_flip(solver):
-    lat = jc.TriangularLattice(6, 6)
+    # The lattice, flipped cell, gtol and iteration cap of tests/test_solver_contract.py
+    # (CONTRACT_*): the same compiled relaxations (through the persistent compilation cache).
+    lat = CONTRACT_LAT
     K, G, p = 1e4, 1e3, 1.0
     prm = jc.Params(K, G, 1e-3)
     ua = analytic.uniaxial_displacement(lat, p, K, G)
     phi = jnp.zeros(lat.num_cells).at[2].set(1.0)
     ref, info_ref = jc.relax(lat, ua, phi, p, prm, solver="lbfgs", gtol=1e-12)
     assert bool(info_ref.converged)
-    u, info = jc.relax(lat, ua, phi, p, prm, solver=solver, gtol=1e-9)
+    u, info = jc.relax(lat, ua, phi, p, prm, solver=solver, **CONTRACT_OPTS)
     assert bool(info.converged), info
     assert float(info.grad_norm) <= 1e-9
     assert int(info.grad_evals) >= int(info.iterations) >= 1
@@ -68,12 +77,12 @@ def test_solvers_agree_after_a_flip(solver):
 
 def test_jaxopt_ncg_reports_its_state_honestly():
     """jaxopt's NonlinearCG stalls (DESIGN.md section 3); it must say so, not claim success."""
-    lat = jc.TriangularLattice(5, 5)
+    lat = CONTRACT_LAT  # and CONTRACT_OPTS: the compiled relaxation of the contract test
     prm = jc.Params(1e4, 1e3, 1e-3)
     ua = analytic.uniaxial_displacement(lat, 1.0, 1e4, 1e3)
     phi = jnp.zeros(lat.num_cells).at[0].set(1.0)
-    u, info = jc.relax(lat, ua, phi, 1.0, prm, solver="jaxopt-ncg", gtol=1e-9, maxiter=300)
-    g = jax.grad(jc.mechanical_energy, argnums=1)(lat, u, phi, 1.0, prm)
+    u, info = jc.relax(lat, ua, phi, 1.0, prm, solver="jaxopt-ncg", **CONTRACT_OPTS)
+    g = jax.jit(jax.grad(jc.mechanical_energy, argnums=1), static_argnums=0)(lat, u, phi, 1.0, prm)
     gn = float(jnp.max(jnp.abs(jnp.where(jnp.asarray(lat.fixed_vertices)[:, None], 0, g))))
     assert np.isclose(float(info.grad_norm), gn, rtol=1e-10)
     assert bool(info.converged) == (gn <= 1e-9)
@@ -95,7 +104,7 @@ def test_converged_start_costs_one_gradient():
     lat = jc.TriangularLattice(5, 5)
     prm = jc.Params(1e4, 1e3, 1e-3)
     ua = analytic.uniaxial_displacement(lat, 1.0, 1e4, 1e3)
-    _, info = jc.relax(lat, ua, jnp.zeros(lat.num_cells), 1.0, prm)
+    _, info = jc.relax(lat, ua, jnp.zeros(lat.num_cells), 1.0, prm, gtol=GTOL)
     assert int(info.iterations) == 0 and int(info.grad_evals) == 1 and bool(info.converged)
 
 
@@ -106,10 +115,12 @@ def test_relax_vmaps_over_phi(solver):
     prm = jc.Params(1e4, 1e3, 1e-3)
     ua = analytic.uniaxial_displacement(lat, 1.0, 1e4, 1e3)
     phis = jnp.zeros((3, lat.num_cells)).at[jnp.arange(3), jnp.array([0, 2, 4])].set(1.0)
-    batched, info = jax.vmap(lambda ph: jc.relax(lat, ua, ph, 1.0, prm, solver=solver))(phis)
+    batched, info = jax.vmap(lambda ph: jc.relax(lat, ua, ph, 1.0, prm, solver=solver, gtol=GTOL))(
+        phis
+    )
     assert bool(jnp.all(info.converged))
     for k in range(3):
-        single, _ = jc.relax(lat, ua, phis[k], 1.0, prm, solver=solver)
+        single, _ = jc.relax(lat, ua, phis[k], 1.0, prm, solver=solver, gtol=GTOL)
         tr_b = jc.volumetric_strain(lat, batched[k])
         tr_s = jc.volumetric_strain(lat, single)
         assert np.max(np.abs(tr_b - tr_s)) < 1e-8
@@ -122,7 +133,7 @@ def test_relax_vmaps_over_K():
 
     def one(K):
         ua = analytic.uniaxial_displacement(lat, 1.0, K, 1e3)
-        return jc.relax(lat, ua, phi, 1.0, jc.Params(K, 1e3, 1e-3), gtol=1e-11)[0]
+        return jc.relax(lat, ua, phi, 1.0, jc.Params(K, 1e3, 1e-3), gtol=GTOL)[0]
 
     batched = jax.vmap(one)(Ks)
     for k, K in enumerate(Ks):
@@ -153,7 +164,7 @@ def test_grad_through_relax_matches_finite_differences():
     ua = analytic.uniaxial_displacement(lat, 1.0, 1e4, 1e3)
 
     def wet_trace(K, p):
-        u, _ = jc.relax(lat, ua, phi, p, jc.Params(K, 1e3, 1e-3), gtol=1e-12)
+        u, _ = jc.relax(lat, ua, phi, p, jc.Params(K, 1e3, 1e-3), gtol=GTOL)
         return jnp.sum(jnp.where(phi == 0, jc.volumetric_strain(lat, u), 0.0))
 
     dK, dp = jax.grad(wet_trace, argnums=(0, 1))(1e4, 1.0)

@@ -83,10 +83,11 @@ def test_plbfgs_descends_monotonically_in_the_shear_band_regime():
             armijo_ftol=FTOL,
         )
     )
-    E = [float(fun(x0))]
+    energy = jax.jit(fun)
+    E = [float(energy(x0))]
     for k in range(1, 31):
         x, info = run(k)
-        E.append(float(fun(x)))
+        E.append(float(energy(x)))
     slack = FTOL * (1 + abs(E[0]))
     assert np.all(np.diff(E) <= slack), np.diff(E).max()
     u, info = jc.relax(lat, free_to_full(lat, x0), phi, p, prm, solver="plbfgs")

@@ -15,16 +15,22 @@ from jaxcrack import rundir, runloop
 from jaxcrack.cli import main
 
 RUN = ["--nx", "6", "--ny", "6", "--seed", "3", "--max-events", "2", "--solver", "lbfgs"]
+# The in-process runs use the same solver: plain L-BFGS is cached across processes (the default
+# "auto" calls SciPy from the step and compiles afresh in every process, see test_resume.py).
+SOLVER = "lbfgs"
 
 
 def cli_env(tmp_path_factory, **extra):
-    cache = tmp_path_factory.getbasetemp() / "jax_cache"
+    # The session's compilation cache (tests/conftest.py), shared with the other CLI tests.
+    cache = os.environ.get(
+        "JAX_COMPILATION_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "jax_cache")
+    )
     env = dict(
         os.environ,
         MPLBACKEND="Agg",
         JAX_PLATFORMS="cpu",
         JAX_ENABLE_X64="1",
-        JAX_COMPILATION_CACHE_DIR=str(cache),
+        JAX_COMPILATION_CACHE_DIR=cache,
         JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
         JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
     )
@@ -40,9 +46,13 @@ def jaxcrack(*args):
 
 def test_concurrent_start_is_refused_and_the_first_run_survives(tmp_path, tmp_path_factory):
     out = tmp_path / "D"
+    lat = jc.TriangularLattice(8, 8)
+    gamma = jc.random_gamma(0, lat, 1e-3)  # computed before the window below opens
+    # The first run sleeps this long holding the lock, before it writes anything; the window
+    # only has to cover the two refused calls and the listing below (milliseconds).
     first = subprocess.Popen(
         jaxcrack("run", *RUN, "--quiet", "--out", str(out)),
-        env=cli_env(tmp_path_factory, _JAXCRACK_SLOW_START="15"),
+        env=cli_env(tmp_path_factory, _JAXCRACK_SLOW_START="6"),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -59,15 +69,10 @@ def test_concurrent_start_is_refused_and_the_first_run_survives(tmp_path, tmp_pa
         else:
             pytest.fail("the first run never took the lock")
         # A second run during the first one's start: refused before it writes anything.
-        lat = jc.TriangularLattice(8, 8)
         with pytest.raises(rundir.RunDirError, match="in use by another jaxcrack process"):
-            runloop.simulate_to_dir(
-                out, lat, jc.random_gamma(0, lat, 1e-3), jc.Params(1e4, 1e3, 1e-3), max_events=3
-            )
+            runloop.simulate_to_dir(out, lat, gamma, jc.Params(1e4, 1e3, 1e-3), max_events=3)
         with pytest.raises(rundir.RunDirError, match="in use by another jaxcrack process"):
-            runloop.simulate_to_dir(
-                out, lat, jc.random_gamma(0, lat, 1e-3), jc.Params(1e4, 1e3, 1e-3), overwrite=True
-            )
+            runloop.simulate_to_dir(out, lat, gamma, jc.Params(1e4, 1e3, 1e-3), overwrite=True)
         assert sorted(p.name for p in out.iterdir()) == [".lock"]
         _, err = first.communicate(timeout=300)
     finally:
@@ -86,9 +91,7 @@ def test_concurrent_start_is_refused_and_the_first_run_survives(tmp_path, tmp_pa
     )
     assert proc.returncode == 2 and "already holds this run" in proc.stderr, proc.stderr
     with pytest.raises(rundir.RunDirError, match="different parameters"):
-        runloop.simulate_to_dir(
-            out, lat, jc.random_gamma(0, lat, 1e-3), jc.Params(1e4, 1e3, 1e-3), max_events=3
-        )
+        runloop.simulate_to_dir(out, lat, gamma, jc.Params(1e4, 1e3, 1e-3), max_events=3)
     s = rundir.run_summary(out)
     assert s["manifest"]["lattice"] == {"nx": 6, "ny": 6}
     assert s["checkpoints"] and all(c["valid"] for c in s["checkpoints"])
@@ -108,7 +111,12 @@ def test_leftover_temporary_files_are_removed_by_a_new_run(tmp_path):
     (out / ".gamma.npy.tmp-99999").write_bytes(b"half")  # a kill before run.json existed
     lat = jc.TriangularLattice(6, 6)
     runloop.simulate_to_dir(
-        out, lat, jc.random_gamma(0, lat, 1e-3), jc.Params(1e4, 1e3, 1e-3), max_events=1
+        out,
+        lat,
+        jc.random_gamma(0, lat, 1e-3),
+        jc.Params(1e4, 1e3, 1e-3),
+        max_events=1,
+        solver=SOLVER,
     )
     assert not [p.name for p in out.rglob("*.tmp-*")]
 
@@ -123,7 +131,9 @@ def small(tmp_path_factory):
 def interrupted(small, tmp_path_factory):
     path = tmp_path_factory.mktemp("int") / "run"
     lat, gamma, prm = small
-    out = runloop.simulate_to_dir(path, lat, gamma, prm, max_events=3, should_stop=lambda: True)
+    out = runloop.simulate_to_dir(
+        path, lat, gamma, prm, max_events=3, should_stop=lambda: True, solver=SOLVER
+    )
     assert out.status == "interrupted"
     return path
 
@@ -215,7 +225,7 @@ def test_full_disk_names_the_file_and_marks_the_run_failed(small, tmp_path, monk
 
     monkeypatch.setattr(runloop, "write_snapshot", full)
     with pytest.raises(runloop.RunFailed, match=r"No space left on device: '.*snap-0+3\.npz'"):
-        runloop.simulate_to_dir(out, lat, gamma, prm, max_events=6, snapshot_every=1)
+        runloop.simulate_to_dir(out, lat, gamma, prm, max_events=6, snapshot_every=1, solver=SOLVER)
     m = json.loads((out / "run.json").read_text())
     assert m["status"] == "failed" and "No space left" in m["error"]
     assert not list(out.rglob("*.tmp-*"))

@@ -1,12 +1,12 @@
 """Every solver of the registry honours one contract, through relax, simulate and simulate_batch.
 
 Three regimes on small lattices (crack-like, IP-like, shear band), each relaxed after one
-surface flip. For every solver name: the public ``relax`` (its own jit) and the traced
-``relax_free`` under an outer ``jit`` + ``vmap`` over the three cases agree; each RelaxInfo is
+surface flip. For every solver name: each RelaxInfo of the public ``relax`` (its own jit) is
 consistent (int64 counters, ``converged`` exactly when ``grad_norm <= gtol`` and the state is
 finite, ``grad_norm`` equal to the max-norm of the returned state's gradient); a converged
-result lies below the warm start in J~; and the same name runs a whole (short) simulation and a
-two-lane simulate_batch whose lanes equal single runs.
+result lies below the warm start in J~; and the same name runs a whole (short) simulation
+(tests/test_solver_simulate.py). For the solvers of BATCHED, the traced ``relax_free`` under an
+outer ``jit`` + ``vmap`` over the three cases agrees with the loop of ``relax`` calls.
 """
 
 import jax
@@ -26,6 +26,12 @@ CASES = {"crack": (1e5, 2e4, 1e-3), "ip": (1e4, 1e3, 1e-2), "shear": (1e3, 1e3, 
 GTOL = 1e-9
 MAXITER = 3000
 LIBRARY = ("jaxopt-lbfgs", "jaxopt-ncg", "optax-lbfgs")
+# jit + vmap of relax_free against the loop: the default and auto-current (every stage of ours
+# under vmap: the preconditioned L-BFGS, the current-stiffness Cholesky, the projected Newton
+# with its host solve run lane by lane, the continuation), plain projected Newton (that host
+# callback as the whole solver), and one library adapter. Every other solver is plain JAX
+# while-loops, batched the same way (each compiles a batched program of its own, ~5-15 s).
+BATCHED = ("auto", "auto-current", "newton", "jaxopt-lbfgs")
 
 
 def _flip_states():
@@ -48,31 +54,39 @@ def test_registry_lists_every_solver_name():
     assert tuple(REGISTRY) == jc.SOLVERS
 
 
+@jax.jit
+def _grad_norm_and_energies(u, u0, phi, p, prm):
+    """max|dJ~/dx| at ``u`` and J~ at ``u`` and ``u0`` (compiled once for every solver)."""
+    g = jax.grad(lambda x: mechanical_energy(LAT, free_to_full(LAT, x), phi, p, prm))(
+        full_to_free(LAT, u)
+    )
+    energy = mechanical_energy(LAT, u, phi, p, prm), mechanical_energy(LAT, u0, phi, p, prm)
+    return jnp.max(jnp.abs(g)), energy
+
+
 def _check_info(info, u, phi, p, prm, u0):
     assert info.iterations.dtype == jnp.int64 and info.grad_evals.dtype == jnp.int64
     assert info.grad_norm.dtype == jnp.float64 and info.converged.dtype == jnp.bool_
     assert int(info.grad_evals) >= 1 and int(info.iterations) >= 0
-    g = jax.grad(lambda x: mechanical_energy(LAT, free_to_full(LAT, x), phi, p, prm))(
-        full_to_free(LAT, u)
-    )
-    gn = float(jnp.max(jnp.abs(g)))
+    gn, (e, e0) = _grad_norm_and_energies(u, u0, phi, p, prm)
     # The reported norm is the state's own (library adapters recompute it; ours carry it).
-    assert np.isclose(float(info.grad_norm), gn, rtol=1e-6, atol=1e-14)
+    assert np.isclose(float(info.grad_norm), float(gn), rtol=1e-6, atol=1e-14)
     finite = bool(jnp.all(jnp.isfinite(u)))
     assert bool(info.converged) == (float(info.grad_norm) <= GTOL and finite)
     if bool(info.converged):
-        assert float(mechanical_energy(LAT, u, phi, p, prm)) < float(
-            mechanical_energy(LAT, u0, phi, p, prm)
-        )
+        assert float(e) < float(e0)
 
 
-@pytest.mark.parametrize("solver", jc.SOLVERS)
-def test_relax_contract_jit_vmap_equals_loop(solver):
-    opts = jc.RelaxOptions(solver, GTOL, MAXITER)
-    loop = [
+def _loop(solver):
+    return [
         jc.relax(LAT, u0, phi, p, prm, solver=solver, gtol=GTOL, maxiter=MAXITER)
         for u0, phi, p, prm in STATES
     ]
+
+
+@pytest.mark.parametrize("solver", jc.SOLVERS)
+def test_relax_contract(solver):
+    loop = _loop(solver)
     for (u0, phi, p, prm), (u, info) in zip(STATES, loop, strict=True):
         _check_info(info, u, phi, p, prm, u0)
     # Which regimes each solver converges in is measured in docs/benchmarks.md; the contract
@@ -80,6 +94,18 @@ def test_relax_contract_jit_vmap_equals_loop(solver):
     if solver in ("auto", "plbfgs", "auto-current"):
         assert all(bool(info.converged) for _, info in loop), solver
 
+    # A converged state given back as the warm start: the solvers the driver trusts to keep it
+    # (KEEPS_CONVERGED_START, used to skip the start relaxation) return it unchanged.
+    for (_, phi, p, prm), (u, info) in zip(STATES, loop, strict=True):
+        if solver in KEEPS_CONVERGED_START and bool(info.converged):
+            u2, info2 = jc.relax(LAT, u, phi, p, prm, solver=solver, gtol=GTOL, maxiter=MAXITER)
+            assert int(info2.iterations) == 0 and np.array_equal(np.asarray(u2), np.asarray(u))
+
+
+@pytest.mark.parametrize("solver", BATCHED)
+def test_relax_jit_vmap_equals_loop(solver):
+    opts = jc.RelaxOptions(solver, GTOL, MAXITER)
+    loop = _loop(solver)  # the relaxations test_relax_contract compiled
     stack = jax.tree.map(lambda *xs: jnp.stack(xs), *STATES)
 
     @jax.jit
@@ -87,13 +113,6 @@ def test_relax_contract_jit_vmap_equals_loop(solver):
     def batched(u0, phi, p, prm):
         x, info = relax_free(LAT, full_to_free(LAT, u0), phi, p, prm, opts)
         return free_to_full(LAT, x), info
-
-    # A converged state given back as the warm start: the solvers the driver trusts to keep it
-    # (KEEPS_CONVERGED_START, used to skip the start relaxation) return it unchanged.
-    for (_, phi, p, prm), (u, info) in zip(STATES, loop, strict=True):
-        if solver in KEEPS_CONVERGED_START and bool(info.converged):
-            u2, info2 = jc.relax(LAT, u, phi, p, prm, solver=solver, gtol=GTOL, maxiter=MAXITER)
-            assert int(info2.iterations) == 0 and np.array_equal(np.asarray(u2), np.asarray(u))
 
     ub, ib = batched(*stack)
     for k, (u, info) in enumerate(loop):

@@ -317,15 +317,10 @@ def _locked(sweep_dir):
 
 @pytest.fixture(scope="module")
 def clean(spec_file, tmp_path_factory, killed_and_rerun):
+    # In this process (the killed sweep and its rerun above ran as commands): no further start of
+    # a Python with jax, and plain L-BFGS's compiled step is in the persistent cache.
     out = tmp_path_factory.mktemp("clean") / "sweep"
-    proc = subprocess.run(
-        jaxcrack("sweep", str(spec_file), "--out", str(out), "--serial", "-q"),
-        env=cli_env(tmp_path_factory),
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert proc.returncode == 0, proc.stderr
+    assert cli.main(["sweep", str(spec_file), "--out", str(out), "--serial", "-q"]) == 0
     return out
 
 
