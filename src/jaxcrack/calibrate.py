@@ -196,7 +196,8 @@ class Calibration:
 # --------------------------------------------------------------------------------------------
 
 
-def _check_start(obs, K0, G0, fit_dgamma, dgamma0):
+def _check_start(obs, K0, G0, fit_dgamma, dgamma0) -> float:
+    """Validate the start; returns the smallest surface gamma of the start's gamma field."""
     check_positive("K0", K0)
     check_positive("G0", G0)
     if fit_dgamma:
@@ -211,14 +212,15 @@ def _check_start(obs, K0, G0, fit_dgamma, dgamma0):
         gamma0 = 1.0 + dgamma0 * obs.xi
     else:
         gamma0 = obs.gamma
-    gmin = float(np.min(gamma0[np.asarray(obs.lattice.top_cells)]))
-    drive = float(analytic.max_invasion_drive(K0, G0, obs.nu))
-    if drive < gmin:
+    gmin = analytic.surface_gamma_min(obs.lattice, gamma0)
+    if not analytic.air_invades(K0, G0, gmin, obs.nu):
+        drive = float(analytic.max_invasion_drive(K0, G0, obs.nu))
         raise ValueError(
             f"start K0 = {K0:g}, G0 = {G0:g} is outside the valid range: K0 + G0 is below the "
             f"hardness condition (eq. hardness condition), p (1 + U_a(p)) never exceeds "
             f"{drive:.6g} < min surface gamma {gmin:.6g}, so air never invades"
         )
+    return gmin
 
 
 def fit(
@@ -278,7 +280,7 @@ def fit(
             raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
     if not (isinstance(xtol, float) and 0 < xtol < 1):
         raise ValueError(f"xtol must be a float in (0, 1), got {xtol!r}")
-    _check_start(obs, K0, G0, fit_dgamma, dgamma0)
+    gmin = _check_start(obs, K0, G0, fit_dgamma, dgamma0)
     P = 3 if fit_dgamma else 2
     prob = ReplayModel(obs, fit_dgamma, ropts, chunk)
     L = prob.events.shape[0]
@@ -292,7 +294,7 @@ def fit(
     theta0 = np.log([K0, G0] + ([dgamma0] if fit_dgamma else []))
     theta = theta0.copy()
     if onset_start and prob.events[0] == 0:
-        theta[:2] += math.log(_onset_sum(obs, fit_dgamma, dgamma0) / (K0 + G0))
+        theta[:2] += math.log(_onset_sum(obs, gmin) / (K0 + G0))
     stages = _stages(prob.events, P) if continuation else [prob.events.shape[0]]
     record, bar = [], _bar(progress, max_iter * len(stages))
     try:
@@ -306,9 +308,13 @@ def fit(
             )
             ev = sub.evaluate(theta)
             if not ev.valid:
-                raise ValueError(
-                    f"start K0 = {K0:g}, G0 = {G0:g} is outside the valid range: {ev.problem}"
+                at = (
+                    f"start K0 = {K0:g}, G0 = {G0:g} is outside the valid range"
+                    if n_lead == stages[0]
+                    else f"the estimate from fewer leading events (K = {math.exp(theta[0]):g}, "
+                    f"G = {math.exp(theta[1]):g}) fails on the first {n_lead}"
                 )
+                raise ValueError(f"{at}: {ev.problem}")
             ev, converged, message = _levenberg_marquardt(sub, ev, max_iter, xtol, record, bar)
             theta = ev.theta
             prob.evaluations += sub.evaluations if sub is not prob else 0
@@ -390,11 +396,10 @@ def _levenberg_marquardt(prob, ev, max_iter, xtol, record, bar):
     return ev, False, "max_iter reached"
 
 
-def _onset_sum(obs, fit_dgamma, dgamma0) -> float:
-    """``K + G`` whose onset ``p (1 + U_a(p)) = min gamma_top`` (eqs. air invasion condition,
-    Ua) lies at the middle of event 0's quantisation interval: ``U_a = gamma_min/p - 1``."""
-    gamma = 1.0 + dgamma0 * obs.xi if fit_dgamma else obs.gamma
-    gmin = float(np.min(gamma[np.asarray(obs.lattice.top_cells)]))
+def _onset_sum(obs, gmin) -> float:
+    """``K + G`` whose onset ``p (1 + U_a(p)) = gmin`` (the smallest surface gamma; eqs. air
+    invasion condition, Ua) lies at the middle of event 0's quantisation interval:
+    ``U_a = gmin/p - 1``."""
     p = float(obs.p[0]) - 0.5 * obs.dp
     strain = 1.0 - gmin / p
     if not 0.0 < strain < obs.nu / (obs.nu + 1.0):

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 from .lattice import TriangularLattice
 from .mechanics import margins
 
-__all__ = ["interface_masks", "most_unstable"]
+__all__ = ["interface_masks", "unstable_cells", "most_unstable"]
 
 
 def interface_masks(lattice: TriangularLattice, phi):
@@ -33,14 +33,20 @@ def interface_masks(lattice: TriangularLattice, phi):
     return wet_if, dry_if
 
 
+def unstable_cells(lattice: TriangularLattice, u, phi, p, gamma):
+    """``(unstable, s)``, each ``(M,)``: the interface cells that are unstable (a wet one for
+    ``s_m >= 0``, a dry one for ``s_m < 0``) and the margins ``s_m``."""
+    s = margins(lattice, u, p, gamma)
+    wet_if, dry_if = interface_masks(lattice, phi)
+    return (wet_if & (s >= 0)) | (dry_if & (s < 0)), s
+
+
 def most_unstable(lattice: TriangularLattice, u, phi, p, gamma):
     """The flip candidate: ``(any_unstable, cell, margin)``.
 
     Among unstable interface cells, the one with the largest ``|s_m|`` (lowest index on ties).
     """
-    s = margins(lattice, u, p, gamma)
-    wet_if, dry_if = interface_masks(lattice, phi)
-    unstable = (wet_if & (s >= 0)) | (dry_if & (s < 0))
+    unstable, s = unstable_cells(lattice, u, phi, p, gamma)
     score = jnp.where(unstable, jnp.abs(s), -1.0)
     m = jnp.argmax(score)
     return score[m] >= 0, m, s[m]

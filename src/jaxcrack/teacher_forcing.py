@@ -19,8 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import analytic
-from .flip_rule import interface_masks, most_unstable
-from .mechanics import margins
+from .flip_rule import most_unstable, unstable_cells
 from .observation import event_kinds, leading_events
 from .options import RelaxOptions
 from .params import Params
@@ -73,9 +72,7 @@ def _replay(st: ModelSpec, theta, u, phi, p_from, p_to, cell, data):
     u, info_a = relax_state(
         st.lattice, st.ropts, u * (p_to / p_from) ** (1.0 / st.nu), phi, p_to, params
     )
-    s = margins(st.lattice, u, p_to, gamma)
-    wet_if, dry_if = interface_masks(st.lattice, phi)
-    unstable = (wet_if & (s >= 0)) | (dry_if & (s < 0))
+    unstable, _ = unstable_cells(st.lattice, u, phi, p_to, gamma)
     _, pick, _ = most_unstable(st.lattice, u, phi, p_to, gamma)
     phi_new = phi.at[cell].set(1.0 - phi[cell])
     u_new, info_b = relax_state(st.lattice, st.ropts, u, phi_new, p_to, params)
@@ -149,7 +146,6 @@ class ReplayModel:
 
     def __init__(self, obs, fit_dgamma, ropts, chunk):
         self.obs = obs
-        self.fit_dgamma = fit_dgamma
         dgamma = obs.dgamma if obs.dgamma is not None else _spread(obs.gamma)
         self.st = ModelSpec(obs.lattice, ropts, obs.nu, obs.b, fit_dgamma)
         gbase = jnp.asarray(obs.xi if fit_dgamma else obs.gamma)
