@@ -27,10 +27,10 @@ GTOL = 1e-9
 MAXITER = 3000
 LIBRARY = ("jaxopt-lbfgs", "jaxopt-ncg", "optax-lbfgs")
 # jit + vmap of relax_free against the loop: the default and auto-current (every stage of ours
-# under vmap: the preconditioned L-BFGS, the current-stiffness Cholesky, the projected Newton
-# with its host solve run lane by lane, the continuation), plain projected Newton (that host
-# callback as the whole solver), and one library adapter. Every other solver is plain JAX
-# while-loops, batched the same way (each compiles a batched program of its own, ~5-15 s).
+# under vmap: the preconditioned L-BFGS, the current-stiffness Cholesky, the projected Newton,
+# the continuation), plain projected Newton, and one library adapter. Every other solver is
+# plain JAX while-loops, batched the same way (each compiles a batched program of its own,
+# ~5-15 s). The host (SuperLU) Newton direction under vmap: test_newton_linear_solvers_agree.
 BATCHED = ("auto", "auto-current", "newton", "jaxopt-lbfgs")
 
 
@@ -147,3 +147,41 @@ def test_tunables_are_fields_of_the_compile_key():
         jc.RelaxOptions(auto_switch=0)
     with pytest.raises(ValueError, match="solver must be one of"):
         jc.RelaxOptions("bfgs")
+
+
+def test_newton_linear_solvers_agree():
+    """The Newton direction from the pure-JAX block Cholesky (the default) and from SciPy's
+    sparse LU on the host: the same minimum, to within what gtol allows, in a similar number of
+    iterations, in each regime; and the host solve also runs under vmap (lane by lane)."""
+    runs = {}
+    for ls in jc.LINEAR_SOLVERS:
+        opts = jc.RelaxOptions("newton", GTOL, MAXITER, linear_solver=ls)
+        runs[ls] = [jc.relax(LAT, u0, phi, p, prm, options=opts) for u0, phi, p, prm in STATES]
+    for case, (u0, phi, p, prm) in enumerate(STATES):
+        (u_b, i_b), (u_s, i_s) = runs["blockchol"][case], runs["superlu"][case]
+        _check_info(i_b, u_b, phi, p, prm, u0)
+        assert bool(i_b.converged) == bool(i_s.converged), case
+        if bool(i_s.converged):
+            # The margins of wet cells decide the flips (u is not unique at the zero-stiffness
+            # vertices of expanded dry cells): they agree far below the 1e-6 between flips.
+            wet = np.asarray(phi) == 0
+            s_b = np.asarray(jc.margins(LAT, u_b, p, jnp.ones(LAT.num_cells)))[wet]
+            s_s = np.asarray(jc.margins(LAT, u_s, p, jnp.ones(LAT.num_cells)))[wet]
+            np.testing.assert_allclose(s_b, s_s, rtol=0, atol=1e-10)
+            assert abs(int(i_b.iterations) - int(i_s.iterations)) <= 2, case
+    opts = jc.RelaxOptions("newton", GTOL, MAXITER, linear_solver="superlu")
+    stack = jax.tree.map(lambda *xs: jnp.stack(xs), *STATES)
+
+    @jax.jit
+    @jax.vmap
+    def batched(u0, phi, p, prm):
+        x, info = relax_free(LAT, full_to_free(LAT, u0), phi, p, prm, opts)
+        return free_to_full(LAT, x), info
+
+    ub, ib = batched(*stack)
+    for k, (u, info) in enumerate(runs["superlu"]):
+        assert bool(ib.converged[k]) == bool(info.converged)
+        if bool(info.converged):
+            np.testing.assert_allclose(np.asarray(ub[k]), np.asarray(u), rtol=0, atol=1e-9)
+    with pytest.raises(ValueError, match="linear_solver must be one of"):
+        jc.RelaxOptions(linear_solver="cholmod")

@@ -17,7 +17,7 @@ from .invasion import NonConvergenceError, Runner, simulate, simulate_batch
 from .lattice import TriangularLattice
 from .mechanics import energy, margins, mechanical_energy, strain, volumetric_strain
 from .observables import alpha_prime, c_of_L, delta_x, depth_moments
-from .options import DEFAULT_GTOL, SOLVERS, RelaxOptions, RunOptions
+from .options import DEFAULT_GTOL, LINEAR_SOLVERS, SOLVERS, RelaxOptions, RunOptions
 from .params import Params
 from .relaxation import relax
 from .results import Events, SimulationResult, Snapshot
@@ -44,6 +44,7 @@ __all__ = [
     "RelaxOptions",
     "RunOptions",
     "SOLVERS",
+    "LINEAR_SOLVERS",
     "DEFAULT_GTOL",
     "simulate",
     "simulate_batch",

@@ -241,12 +241,15 @@ class _PN(NamedTuple):
     stalled: jax.Array
 
 
-def projected_newton(grad_fn, hess_blocks, lattice, x0, gtol, maxiter, *, ridge=1e-10, g0=None):
+def projected_newton(
+    grad_fn, hess_blocks, lattice, x0, gtol, maxiter, *, ridge=1e-10, g0=None, linear_solve=None
+):
     """Newton's method with element-wise PSD-projected Hessians and a derivative-only line search.
 
     Each iteration assembles the element Hessians of ``f~_e`` projected onto their positive
     semi-definite part (``hess_blocks(x) -> (M, 6, 6)``), solves the sparse SPD system exactly on
-    the host, and searches along the Newton direction with the curvature test of
+    the host (or with ``linear_solve(k, g, ridge)``, which solves the same system with a ridge of
+    the same relative size), and searches along the Newton direction with the curvature test of
     :func:`jaxcrack.linesearch.derivative_line_search`; a step is taken only if ``J~``
     decreases along it (measured from gradients by Simpson's rule). If no step is taken the
     iteration stops.
@@ -260,6 +263,11 @@ def projected_newton(grad_fn, hess_blocks, lattice, x0, gtol, maxiter, *, ridge=
     """
     if g0 is None:
         g0 = grad_fn(x0)
+    if linear_solve is None:
+
+        def linear_solve(k, g, ridge):
+            return sparse_solve(lattice, k, g, ridge)
+
     init = _PN(x0, g0, jnp.array(0), jnp.array(1), jnp.array(False))
 
     def cond(c):
@@ -268,7 +276,7 @@ def projected_newton(grad_fn, hess_blocks, lattice, x0, gtol, maxiter, *, ridge=
 
     def body(c):
         k = hess_blocks(c.x)
-        d = -sparse_solve(lattice, k, c.g, jnp.asarray(ridge, c.x.dtype))
+        d = -linear_solve(k, c.g, jnp.asarray(ridge, c.x.dtype))
         dphi0 = jnp.vdot(c.g, d)
         bad = ~(dphi0 < 0)
         d = jnp.where(bad, -c.g, d)

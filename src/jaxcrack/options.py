@@ -22,6 +22,7 @@ from ._checks import check_positive, check_range
 
 __all__ = [
     "SOLVERS",
+    "LINEAR_SOLVERS",
     "DEFAULT_GTOL",
     "DEFAULT_MAXITER",
     "RelaxOptions",
@@ -49,6 +50,8 @@ SOLVERS = (
 DEFAULT_GTOL = 1e-9
 DEFAULT_MAXITER = 20000
 ON_NONCONVERGENCE = ("warn", "raise", "stop")
+# The direct solvers of the Newton direction (RelaxOptions.linear_solver).
+LINEAR_SOLVERS = ("blockchol", "superlu")
 STARTS = ("onset", "zero")
 
 
@@ -77,7 +80,13 @@ class RelaxOptions:
     s3_diagnosis.py compares them). armijo_ftol: the Armijo slack relative to ``1 + |J~|``,
     about 1000x the rounding error of ``J~`` at 40x40. stiffness_ridge: ``"auto-current"``'s
     ridge, relative to the largest diagonal entry of the current stiffness (it makes the
-    zero-stiffness directions of expanded dry cells invertible).
+    zero-stiffness directions of expanded dry cells invertible). linear_solver: how the
+    projected-Newton stages (``"newton"``, and stage 2 of ``"auto"`` and ``"auto-current"``)
+    solve for their direction, one of :data:`LINEAR_SOLVERS`: ``"blockchol"`` (default) the
+    block-tridiagonal Cholesky of :mod:`jaxcrack.blockchol`, pure JAX, so the step is one XLA
+    program that the persistent compilation cache keeps, that vmaps without a host round trip
+    per lane and that runs on a GPU; ``"superlu"`` SciPy's sparse LU on the host through
+    ``jax.pure_callback`` (vmapped lane by lane; never cached on disk).
     """
 
     solver: str = "auto"
@@ -87,8 +96,13 @@ class RelaxOptions:
     descent_line_search: bool = True
     armijo_ftol: float = 1e-11
     stiffness_ridge: float = 1e-8
+    linear_solver: str = "blockchol"
 
     def __post_init__(self):
+        if self.linear_solver not in LINEAR_SOLVERS:
+            raise ValueError(
+                f"linear_solver must be one of {LINEAR_SOLVERS}, got {self.linear_solver!r}"
+            )
         if self.solver not in SOLVERS:
             raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
         g = self.gtol

@@ -13,7 +13,8 @@
 - ``"auto-current"``: ``"auto"`` whose first stage is L-BFGS preconditioned by the exact
   inverse of the current stiffness (the PSD-projected element Hessians of the warm start,
   :mod:`jaxcrack.blockchol`), see :func:`auto_current`.
-- ``"newton"``: projected Newton with sparse direct solves on the host; ``"newton-tr"``:
+- ``"newton"``: projected Newton with direct solves (``RelaxOptions.linear_solver``: the
+  block-tridiagonal Cholesky in pure JAX, or SciPy's sparse LU on the host); ``"newton-tr"``:
   trust-region Newton-Krylov (:mod:`jaxcrack.newton`).
 - ``"jaxopt-lbfgs"``, ``"jaxopt-ncg"``, ``"optax-lbfgs"``: library minimisers
   (:mod:`jaxcrack.adapters`).
@@ -176,9 +177,30 @@ def _plbfgs_restart(pb, x0, opts):
     return x, relax_info(it, nge, gn, x, opts.gtol)
 
 
+def _blockchol_solve(lattice, ridge):
+    # The block Thomas elimination forms explicit Schur-complement inverses; with a ridge of
+    # 1e-10 (SuperLU's) one of them can lose definiteness in rounding (NaN directions, measured
+    # at 16x16, K = 1e5), with stiffness_ridge = 1e-8 the relative residual is 1e-10.
+    def solve(k, g, _ridge):
+        return blockchol.apply_inverse(lattice, blockchol.factorize(lattice, k, ridge), g)
+
+    return solve
+
+
 def _newton_stage(pb, x0, opts, maxiter):
+    lat = pb.lattice
     x, it, nge, gn = projected_newton(
-        pb.grad_fn, hess_blocks(pb.lattice, pb.params), pb.lattice, x0, opts.gtol, maxiter
+        pb.grad_fn,
+        hess_blocks(lat, pb.params),
+        lat,
+        x0,
+        opts.gtol,
+        maxiter,
+        linear_solve=(
+            _blockchol_solve(lat, opts.stiffness_ridge)
+            if opts.linear_solver == "blockchol"
+            else None
+        ),
     )
     return x, relax_info(it, nge, gn, x, opts.gtol)
 
@@ -254,8 +276,8 @@ def auto(pb: Problem, x0, opts: RelaxOptions):
     1. L-BFGS preconditioned by the uniform-state operator, up to ``opts.auto_switch``
        iterations (this alone converges every event of the crack-like and IP-like regimes
        measured);
-    2. if not converged (the shear-band regime), projected Newton with sparse direct solves
-       from the descended state, up to 50 iterations;
+    2. if not converged (the shear-band regime), projected Newton with direct solves
+       (``opts.linear_solver``) from the descended state, up to 50 iterations;
     3. if Newton stalls, the L-BFGS of stage 1 again from Newton's state, for the rest of the
        ``maxiter`` budget.
 
