@@ -188,8 +188,12 @@ def test_nonfinite_relaxation_stops_with_error(monkeypatch):
     # Empty throwaway caches in the driver (monkeypatch puts the real ones back): the poisoned
     # function is traced afresh, never enters the real caches, and does not evict the other
     # tests' compiled steps.
-    for name in ("compiled_advance", "compiled_relax"):
-        monkeypatch.setattr(invasion, name, functools.cache(getattr(step, name).__wrapped__))
+    monkeypatch.setattr(
+        invasion, "compiled_relax", functools.cache(step.compiled_relax.__wrapped__)
+    )
+    monkeypatch.setattr(
+        step, "_compiled_advance", functools.cache(step._compiled_advance.__wrapped__)
+    )
     # The check is the driver's, whatever the solver: plain L-BFGS compiles fastest.
     with pytest.raises(FloatingPointError, match="event 1"):
         jc.simulate(

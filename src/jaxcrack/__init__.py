@@ -17,7 +17,14 @@ from .invasion import NonConvergenceError, Runner, simulate, simulate_batch
 from .lattice import TriangularLattice
 from .mechanics import energy, margins, mechanical_energy, strain, volumetric_strain
 from .observables import alpha_prime, c_of_L, delta_x, depth_moments
-from .options import DEFAULT_GTOL, LINEAR_SOLVERS, SOLVERS, RelaxOptions, RunOptions
+from .options import (
+    DEFAULT_GTOL,
+    LINEAR_SOLVERS,
+    P_SEARCHES,
+    SOLVERS,
+    RelaxOptions,
+    RunOptions,
+)
 from .params import Params
 from .relaxation import relax
 from .results import Events, SimulationResult, Snapshot
@@ -45,6 +52,7 @@ __all__ = [
     "RunOptions",
     "SOLVERS",
     "LINEAR_SOLVERS",
+    "P_SEARCHES",
     "DEFAULT_GTOL",
     "simulate",
     "simulate_batch",

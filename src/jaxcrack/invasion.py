@@ -210,7 +210,9 @@ class Runner:
         pad = self._n_lanes - self.B
         gamma_j = jnp.asarray(np.concatenate([gamma_b, np.repeat(gamma_b[-1:], pad, axis=0)]))
         self._gamma_in = gamma_j if self.batched else gamma_j[0]
-        self._step = compiled_advance(lattice, self.relax_options, self.batched, self.n_shards)
+        self._step = compiled_advance(
+            lattice, self.relax_options, self.batched, self.n_shards, opts.p_search
+        )
         self.columns = [{name: [] for name, _ in COLUMNS} for _ in range(self.B)]
         self.snapshots = [[] for _ in range(self.B)]
         self.stop_override = [None] * self.B
@@ -487,6 +489,11 @@ _DOC_ARGS = """
         (rounded down to the grid ``n dp``, as ``p_max`` is) and go on from there; default 0.
         With ``p_max`` equal to it the run stays at one pressure: it ends once no interface
         cell is unstable there.
+      p_search: ``"step"`` (default) relaxes at every grid pressure on the way to the next
+        event; ``"bisect"`` tries ``k + 1, k + 2, k + 4, ...`` grid steps and bisects, so a gap
+        of ``n`` grid steps costs about ``2 log2 n`` relaxations. It finds the same first
+        unstable grid pressure where the margins grow with ``p`` at fixed phi (tested against
+        stepping), and pays where events are many grid steps apart (a fine ``dp``).
 """
 
 
@@ -508,6 +515,7 @@ def simulate(
     start=_DEFAULTS.start,
     initial_phi=None,
     p_start=None,
+    p_search=_DEFAULTS.p_search,
 ):
     """Run the drying invasion on one lattice until a stop condition holds.
 
@@ -516,7 +524,7 @@ def simulate(
     require_x64()
     options = RunOptions(
         stop_depth, stop_dry_fraction, max_events, p_max, solver, gtol, maxiter,
-        snapshot_every, on_nonconvergence, start,
+        snapshot_every, on_nonconvergence, start, p_search,
     )  # fmt: skip
     g = check_gamma(gamma, lattice) if isinstance(lattice, TriangularLattice) else gamma
     return _run(
@@ -550,6 +558,7 @@ def simulate_batch(
     shard=None,
     initial_phi=None,
     p_start=None,
+    p_search=_DEFAULTS.p_search,
 ):
     """Run ``B`` lanes (one per row of ``gammas`` ``(B, M)``) in lockstep with ``jax.vmap``.
 
@@ -565,7 +574,7 @@ def simulate_batch(
     require_x64()
     options = RunOptions(
         stop_depth, stop_dry_fraction, max_events, p_max, solver, gtol, maxiter,
-        snapshot_every, on_nonconvergence, start,
+        snapshot_every, on_nonconvergence, start, p_search,
     )  # fmt: skip
     g = (
         check_gamma(gammas, lattice, batched=True)

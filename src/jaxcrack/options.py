@@ -23,6 +23,7 @@ from ._checks import check_positive, check_range
 __all__ = [
     "SOLVERS",
     "LINEAR_SOLVERS",
+    "P_SEARCHES",
     "DEFAULT_GTOL",
     "DEFAULT_MAXITER",
     "RelaxOptions",
@@ -50,6 +51,8 @@ SOLVERS = (
 DEFAULT_GTOL = 1e-9
 DEFAULT_MAXITER = 20000
 ON_NONCONVERGENCE = ("warn", "raise", "stop")
+# How the step finds the next unstable grid pressure (RunOptions.p_search).
+P_SEARCHES = ("step", "bisect")
 # The direct solvers of the Newton direction (RelaxOptions.linear_solver).
 LINEAR_SOLVERS = ("blockchol", "superlu")
 STARTS = ("onset", "zero")
@@ -142,7 +145,10 @@ class RunOptions:
     after this many flips (``>= 1``). p_max: stop when p would exceed it (``> 0``; ``None``:
     ``p_onset + 20 dgamma``). solver, gtol, maxiter: the relaxation, see :class:`RelaxOptions`.
     snapshot_every: keep ``(u, phi, p)`` every this many events (``>= 1``). on_nonconvergence:
-    one of :data:`ON_NONCONVERGENCE`. start: one of :data:`STARTS`.
+    one of :data:`ON_NONCONVERGENCE`. start: one of :data:`STARTS`. p_search: one of
+    :data:`P_SEARCHES`, how the next unstable grid pressure is found: ``"step"`` relaxes at
+    every grid pressure, ``"bisect"`` at ``k + 1, k + 2, k + 4, ...`` and then bisects
+    (:func:`jaxcrack.step.advance`; the same flips where the margins grow with ``p``).
 
     Values are kept as given (NumPy scalars become Python scalars), so :meth:`to_dict` is what a
     run directory's manifest and fingerprint have always held.
@@ -158,6 +164,7 @@ class RunOptions:
     snapshot_every: int | None = None
     on_nonconvergence: str = "warn"
     start: str = "onset"
+    p_search: str = "step"
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -181,6 +188,8 @@ class RunOptions:
             )
         if self.start not in STARTS:
             raise ValueError(f"start must be 'onset' or 'zero', got {self.start!r}")
+        if self.p_search not in P_SEARCHES:
+            raise ValueError(f"p_search must be one of {P_SEARCHES}, got {self.p_search!r}")
         RelaxOptions(self.solver, self.gtol, self.maxiter)  # validates these three
 
     @property
@@ -189,8 +198,13 @@ class RunOptions:
         return RelaxOptions(self.solver, self.gtol, self.maxiter)
 
     def to_dict(self) -> dict:
-        """``{name: value}`` in :data:`RUN_OPTION_NAMES` order (JSON scalars)."""
-        return {name: getattr(self, name) for name in RUN_OPTION_NAMES}
+        """``{name: value}`` in :data:`RUN_OPTION_NAMES` order (JSON scalars). ``p_search`` is
+        left out at its default ``"step"``, so the manifests and fingerprints of runs made
+        before it existed are unchanged."""
+        d = {name: getattr(self, name) for name in RUN_OPTION_NAMES}
+        if d["p_search"] == "step":
+            del d["p_search"]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> RunOptions:

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from . import analytic
-from .contract import no_relaxation
+from .contract import RelaxInfo, no_relaxation
 from .flip_rule import most_unstable
 from .mechanics import free_to_full, full_to_free, mechanical_energy
 from .observables import Observables, observables
@@ -87,6 +87,30 @@ StepRecord.__doc__ = (
 )
 
 
+class _Pass(NamedTuple):
+    # The carry of advance's loop. (u_lo, k_lo): the last stable relaxed state; hi: the lowest
+    # tried unstable grid index (-1: none yet), u_hi its state and (cell, margin) its flip
+    # candidate; step: the next trial offset from k_lo; any_u: hi is the first unstable index,
+    # so the next pass flips; u_flip, info: the relaxed state after the flip and its RelaxInfo;
+    # n, nge, conv: the count, gradient evaluations and convergence of the search relaxations.
+    u_lo: jax.Array
+    k_lo: jax.Array
+    u_hi: jax.Array
+    hi: jax.Array
+    step: jax.Array
+    phi: jax.Array
+    any_u: jax.Array
+    cell: jax.Array
+    margin: jax.Array
+    flipped: jax.Array
+    u_flip: jax.Array
+    info: RelaxInfo
+    n: jax.Array
+    nge: jax.Array
+    conv: jax.Array
+    finite: jax.Array
+
+
 class Stops(NamedTuple):
     """The traced stop conditions of a run (scalars shared by all lanes)."""
 
@@ -104,14 +128,30 @@ def relax_state(lattice, options: RelaxOptions, u, phi, p, params):
 
 
 def advance(
-    lattice, options: RelaxOptions, state: InvasionState, gamma, params: Params, stops: Stops
+    lattice,
+    options: RelaxOptions,
+    state: InvasionState,
+    gamma,
+    params: Params,
+    stops: Stops,
+    p_search: str = "step",
 ):
     """Advance one lane to its next flip (pure; see the module docstring).
+
+    ``p_search`` (static): ``"step"`` relaxes at every grid pressure up to the first unstable
+    one; ``"bisect"`` tries the grid indices ``k + 1, k + 2, k + 4, ...`` from the last stable
+    one and then bisects between the last stable and the first unstable tried index, relaxing
+    only there (from the last stable state, scaled), so a gap of ``n`` grid steps costs about
+    ``2 log2 n`` relaxations instead of ``n``. Both give the first unstable grid index when
+    the set of unstable cells only grows with ``p`` at fixed ``phi`` (the margins ``s_m =
+    p (1 + tr U_m) - gamma_m`` increase with ``p``, as they do while ``|tr U| << 1``);
+    ``"bisect"`` cannot see an instability that appears and disappears again inside a gap.
 
     Returns ``(new_state, StepRecord)``. A lane that is already done is returned unchanged.
     """
     dp = params.dp
     active = ~state.done
+    growth = {"step": 1, "bisect": 2}[p_search]
 
     def p_of(k):
         return k.astype(jnp.float64) * dp
@@ -119,68 +159,88 @@ def advance(
     any0, cell0, margin0 = most_unstable(lattice, state.u, state.phi, p_of(state.p_index), gamma)
     has_wet = jnp.any(state.phi < 0.5)
 
-    # One loop, one relaxation site: each pass either raises p by one grid step and relaxes
-    # (P2, while no interface cell is unstable) or flips the most unstable cell and relaxes
-    # (P3, the last pass). The solver is then traced and compiled once per step, not twice.
-    # (any_u, cell, margin) is the flip candidate of the carried state before its flip.
-    def cond(c):
-        u, k, phi, any_u, cell, margin, flipped, n, nge, conv, finite, info = c
-        go = any_u | (has_wet & (k < stops.p_max_index))
-        return active & ~flipped & finite & go
+    # One loop, one relaxation site: each pass either relaxes at a tried grid pressure (P2)
+    # or flips the most unstable cell and relaxes (P3, the last pass), so the solver is traced
+    # and compiled once per step, not twice. With growth 1 every pass tries k_lo + 1: plain
+    # stepping, operation for operation.
+    def cond(c: _Pass):
+        search = (c.hi >= 0) | (has_wet & (c.k_lo < stops.p_max_index))
+        return active & ~c.flipped & c.finite & (c.any_u | search)
 
-    def body(c):
-        u, k, phi, any_u, cell, margin, flipped, n, nge, conv, finite, info = c
-        stepped = ~any_u
-        k_new = jnp.where(stepped, k + 1, k)
-        p_old, p_new = p_of(k), p_of(k_new)
+    def body(c: _Pass):
+        searching = ~c.any_u
+        j = jnp.where(
+            c.hi >= 0, (c.k_lo + c.hi) // 2, jnp.minimum(c.k_lo + c.step, stops.p_max_index)
+        )
+        p_old, p_new = p_of(c.k_lo), p_of(jnp.where(searching, j, c.hi))
         scale = jnp.where(
             p_old > 0, (p_new / jnp.where(p_old > 0, p_old, 1.0)) ** (1 / params.nu), 1.0
         )
-        u_new, info_new = relax_state(
+        flipped_phi = c.phi.at[c.cell].set(1.0 - c.phi[c.cell])
+        u_new, info = relax_state(
             lattice,
             options,
-            jnp.where(stepped, u * scale, u),
-            jnp.where(stepped, phi, phi.at[cell].set(1.0 - phi[cell])),
+            jnp.where(searching, c.u_lo * scale, c.u_hi),
+            jnp.where(searching, c.phi, flipped_phi),
             p_new,
             params,
         )
-        next_any, next_cell, next_margin = most_unstable(lattice, u_new, phi, p_new, gamma)
-
-        def keep(a, b):
-            return jnp.where(stepped, a, b)
-
-        return (
-            u_new,
-            k_new,
-            keep(phi, phi.at[cell].set(1.0 - phi[cell])),
-            keep(next_any, any_u),
-            keep(next_cell, cell),
-            keep(next_margin, margin),
-            any_u,
-            n + stepped.astype(n.dtype),
-            nge + keep(info_new.grad_evals, 0),
-            conv & keep(info_new.converged, True),
-            finite & jnp.all(jnp.isfinite(u_new)),
-            jax.tree.map(lambda a, b: keep(b, a), info_new, info),
+        unstable, cell_j, margin_j = most_unstable(lattice, u_new, c.phi, p_new, gamma)
+        stable = searching & ~unstable
+        found = searching & unstable
+        k_lo = jnp.where(stable, j, c.k_lo)
+        hi = jnp.where(found, j, c.hi)
+        return _Pass(
+            u_lo=jnp.where(stable, u_new, c.u_lo),
+            k_lo=k_lo,
+            u_hi=jnp.where(found, u_new, c.u_hi),
+            hi=hi,
+            step=jnp.where(stable & (c.hi < 0), c.step * growth, c.step),
+            phi=jnp.where(searching, c.phi, flipped_phi),
+            any_u=c.any_u | (searching & (hi >= 0) & (hi == k_lo + 1)),
+            cell=jnp.where(found, cell_j, c.cell),
+            margin=jnp.where(found, margin_j, c.margin),
+            flipped=c.any_u,
+            u_flip=jnp.where(searching, c.u_flip, u_new),
+            info=jax.tree.map(lambda a, b: jnp.where(searching, b, a), info, c.info),
+            n=c.n + searching.astype(c.n.dtype),
+            nge=c.nge + jnp.where(searching, info.grad_evals, 0),
+            conv=c.conv & (c.any_u | info.converged),
+            finite=c.finite & jnp.all(jnp.isfinite(u_new)),
         )
 
-    c0 = (
-        state.u,
-        state.p_index,
-        state.phi,
-        any0,
-        cell0,
-        margin0,
-        jnp.array(False),
-        jnp.array(0),
-        jnp.array(0, jnp.int64),
-        jnp.array(True),
-        jnp.array(True),
-        jax.tree.map(lambda a: jnp.asarray(a, jnp.result_type(a)), no_relaxation()),
+    k0 = state.p_index
+    c = lax.while_loop(
+        cond,
+        body,
+        _Pass(
+            u_lo=state.u,
+            k_lo=k0,
+            u_hi=state.u,
+            hi=jnp.where(any0, k0, -1).astype(k0.dtype),
+            step=jnp.ones((), k0.dtype),
+            phi=state.phi,
+            any_u=any0,
+            cell=cell0,
+            margin=margin0,
+            flipped=jnp.array(False),
+            u_flip=state.u,
+            info=jax.tree.map(lambda a: jnp.asarray(a, jnp.result_type(a)), no_relaxation()),
+            n=jnp.array(0),
+            nge=jnp.array(0, jnp.int64),
+            conv=jnp.array(True),
+            finite=jnp.array(True),
+        ),
     )
-    u_new, k, phi, any_u, cell, margin, flip, n_ps, nge_ps, conv_ps, finite, info = lax.while_loop(
-        cond, body, c0
-    )
+    flip, phi, any_u, info, finite = c.flipped, c.phi, c.any_u, c.info, c.finite
+    n_ps, nge_ps, conv_ps = c.n, c.nge, c.conv
+    # After a flip: the relaxed flipped state at hi. Without one: the last stable state, and
+    # the record names the candidate there, as it always has.
+    u_new = jnp.where(flip, c.u_flip, c.u_lo)
+    k = jnp.where(flip, c.hi, c.k_lo)
+    _, cell_end, margin_end = most_unstable(lattice, u_new, phi, p_of(k), gamma)
+    cell = jnp.where(flip, c.cell, cell_end)
+    margin = jnp.where(flip, c.margin, margin_end)
     p = p_of(k)
     new_val = 1.0 - state.phi[cell]
     n_events = state.n_events + flip.astype(state.n_events.dtype)
@@ -276,11 +336,19 @@ def over_lanes(f, batched: bool, n_shards: int):
     return call
 
 
+def compiled_advance(
+    lattice, options: RelaxOptions, batched: bool, n_shards: int = 1, p_search: str = "step"
+):
+    """:func:`advance` compiled for one lattice, options and ``p_search``, vmapped if
+    ``batched`` and split over ``n_shards`` devices (cached, so every Runner with these
+    statics shares it)."""
+    return _compiled_advance(lattice, options, bool(batched), int(n_shards), p_search)
+
+
 @functools.cache
-def compiled_advance(lattice, options: RelaxOptions, batched: bool, n_shards: int = 1):
-    """:func:`advance` compiled for one lattice and options, vmapped if ``batched`` and split
-    over ``n_shards`` devices (cached, so every Runner with these statics shares it)."""
-    return over_lanes(functools.partial(advance, lattice, options), batched, n_shards)
+def _compiled_advance(lattice, options, batched, n_shards, p_search):
+    step = functools.partial(advance, lattice, options, p_search=p_search)
+    return over_lanes(step, batched, n_shards)
 
 
 @functools.cache
