@@ -78,3 +78,17 @@ def test_p_search_option():
     assert "p_search" not in jc.RunOptions().to_dict()
     assert jc.RunOptions(p_search="bisect").to_dict()["p_search"] == "bisect"
     assert jc.RunOptions.from_dict({"p_search": "bisect"}).p_search == "bisect"
+
+
+def test_cli_run_records_p_search(tmp_path):
+    import json
+
+    from jaxcrack import cli
+
+    out = tmp_path / "r"
+    argv = ["run", "--nx", "10", "--ny", "10", "--max-events", "3", "--out", str(out)]
+    assert cli.main([*argv, "--p-search", "bisect"]) == 0
+    m = json.loads((out / "run.json").read_text())
+    assert m["options"]["p_search"] == "bisect" and m["n_events"] == 3
+    # Resuming with the other search is refused by name.
+    assert cli.main(["resume", str(out), "--p-search", "step"]) == 2

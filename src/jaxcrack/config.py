@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .options import RUN_OPTION_NAMES, RunOptions
+from .options import OMITTED_AT_DEFAULT, P_SEARCHES, RUN_OPTION_NAMES, RunOptions
 
 __all__ = [
     "RUN_KEYS",
@@ -58,6 +58,11 @@ RUN_KEYS = {
         "warn, stop or raise when a relaxation does not converge",
     ),
     "start": (str, _RUN.start, "onset (start just below the analytic onset) or zero (from p = 0)"),
+    "p_search": (
+        str,
+        _RUN.p_search,
+        "pressure search between events: step (every grid pressure) or bisect",
+    ),
     "checkpoint_every": (int, 50, "checkpoint every this many events (>= 1)"),
     "checkpoint_seconds": (float, 60.0, "... or after this many seconds (> 0)"),
     "keep_checkpoints": (int, 2, "number of newest checkpoints kept (>= 2)"),
@@ -69,6 +74,7 @@ OPTIONAL = frozenset({k for k, v in RUN_KEYS.items() if v[1] is None} | {"stop_d
 CHOICES = {
     "on_nonconvergence": ("warn", "stop", "raise"),
     "start": ("onset", "zero"),
+    "p_search": P_SEARCHES,
 }
 # The checkpoint cadence: how often a run is saved, not what it computes.
 CADENCE_KEYS = ("checkpoint_every", "checkpoint_seconds", "keep_checkpoints")
@@ -171,5 +177,6 @@ def model_inputs(opts):
 
 def sim_options(opts) -> dict:
     """The run options (:data:`~jaxcrack.options.RUN_OPTION_NAMES`) of merged options, as the
-    keywords of :func:`jaxcrack.runloop.simulate_to_dir`."""
-    return {k: opts[k] for k in RUN_OPTION_NAMES}
+    keywords of :func:`jaxcrack.runloop.simulate_to_dir` (a sweep point hashed without an
+    option of :data:`~jaxcrack.options.OMITTED_AT_DEFAULT` has it at its default)."""
+    return {k: opts[k] if k in opts else OMITTED_AT_DEFAULT[k] for k in RUN_OPTION_NAMES}

@@ -24,6 +24,8 @@ __all__ = [
     "SOLVERS",
     "LINEAR_SOLVERS",
     "P_SEARCHES",
+    "OMITTED_AT_DEFAULT",
+    "stored_options",
     "DEFAULT_GTOL",
     "DEFAULT_MAXITER",
     "RelaxOptions",
@@ -201,10 +203,7 @@ class RunOptions:
         """``{name: value}`` in :data:`RUN_OPTION_NAMES` order (JSON scalars). ``p_search`` is
         left out at its default ``"step"``, so the manifests and fingerprints of runs made
         before it existed are unchanged."""
-        d = {name: getattr(self, name) for name in RUN_OPTION_NAMES}
-        if d["p_search"] == "step":
-            del d["p_search"]
-        return d
+        return stored_options({name: getattr(self, name) for name in RUN_OPTION_NAMES})
 
     @classmethod
     def from_dict(cls, d: dict) -> RunOptions:
@@ -217,3 +216,11 @@ class RunOptions:
 
 
 RUN_OPTION_NAMES = tuple(f.name for f in dataclasses.fields(RunOptions))
+# Run options added after run directories and sweeps existed: at these defaults they are left
+# out of manifests, fingerprints and sweep point hashes, which so stay what they were.
+OMITTED_AT_DEFAULT = {"p_search": "step"}
+
+
+def stored_options(d: dict) -> dict:
+    """``d`` without the options of :data:`OMITTED_AT_DEFAULT` that hold their default."""
+    return {k: v for k, v in d.items() if OMITTED_AT_DEFAULT.get(k, object()) != v}

@@ -64,7 +64,7 @@ from .files import (
     sha256_bytes,
     utc_now,
 )
-from .options import DEFAULT_GTOL, RUN_OPTION_NAMES
+from .options import DEFAULT_GTOL, OMITTED_AT_DEFAULT, RUN_OPTION_NAMES, stored_options
 from .schema import COLUMNS, STOP_REASONS, checkpoint_key
 
 __all__ = [
@@ -331,7 +331,12 @@ def check_expected(path, manifest: dict, expect: dict | None) -> None:
     if not expect:
         return
     given = {k: v for k, v in expect.items() if v is not None}
-    have = {**manifest["lattice"], **manifest["params"], **manifest["options"]}
+    have = {
+        **manifest["lattice"],
+        **manifest["params"],
+        **OMITTED_AT_DEFAULT,
+        **manifest["options"],
+    }
     unknown = sorted(set(given) - set(have))
     if unknown:
         raise RunDirError(f"unknown run settings {unknown}")
@@ -529,7 +534,7 @@ def save_run(result, path, *, overwrite: bool = False) -> Path:
         raise RunDirError(f"{path} already holds a run; pass overwrite=True to replace it")
     if overwrite:
         remove_run_files(path)
-    options = {k: None for k in RUN_OPTION_NAMES}
+    options = stored_options({k: None for k in RUN_OPTION_NAMES if k not in OMITTED_AT_DEFAULT})
     options.update(solver=result.solver, gtol=float(result.gtol))
     manifest, gamma_bytes = new_manifest(
         result.lattice, result.params, result.gamma, None, options, {"keep": 2}, result.versions

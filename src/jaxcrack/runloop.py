@@ -170,6 +170,7 @@ def simulate_to_dir(
     snapshot_every=None,
     on_nonconvergence="warn",
     start="onset",
+    p_search="step",
     checkpoint_every=50,
     checkpoint_seconds=60.0,
     keep_checkpoints=2,
@@ -214,12 +215,13 @@ def simulate_to_dir(
         snapshot_every=snapshot_every,
         on_nonconvergence=on_nonconvergence,
         start=start,
+        p_search=p_search,
     )
     if options is None:
         options = RunOptions(**kw)
     elif not isinstance(options, RunOptions):
         raise ValueError(f"options must be a RunOptions, got {type(options).__name__}")
-    elif kw != RunOptions().to_dict():
+    elif RunOptions(**kw) != RunOptions():
         raise ValueError("pass either options or the run keywords, not both")
     opts_d = options.to_dict()
     versions = run_versions()

@@ -33,6 +33,7 @@ from .config import (
     default_snapshot_every,
 )
 from .disorder import SEED_MAX
+from .options import OMITTED_AT_DEFAULT
 from .runloop import check_cadence
 
 __all__ = [
@@ -254,6 +255,8 @@ def _canonical(opts: dict, where: str) -> dict:
             continue
         kind = RUN_KEYS[key][0]
         v = o[key]
+        if key in OMITTED_AT_DEFAULT and v == OMITTED_AT_DEFAULT[key]:
+            continue  # so the hashes of points made before this option existed hold
         if key == "dp":
             v = float(params.dp)  # resolved default, so dp omitted == dp = dgamma/500
         if v is None:
