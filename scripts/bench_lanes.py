@@ -1,0 +1,102 @@
+"""Vmapped lanes against serial runs: throughput and lane utilisation (issue 11).
+
+``B`` seeds of one case run (a) as one ``simulate_batch``-style batch (``jaxcrack.Runner`` with
+``batched=True``, stepped call by call) and (b) one after another with the single-lane step,
+both with the same run options, after a warm-up of each compiled step. Per batched call, lane
+``b`` does ``E_b`` gradient evaluations of useful work (its pressure-step and flip
+relaxations); a vmapped call costs at least ``B * max_b E_b`` lane-evaluations, because every
+loop runs for its slowest lane. So::
+
+    utilisation <= sum_calls sum_b E_b / (B * sum_calls max_b E_b)
+
+an upper bound (the bound ignores that the passes inside a call are also in lockstep); it is
+device independent. Reported: events/s of both, their ratio, the bound, for each p_search.
+
+    python scripts/bench_lanes.py                    # 24x24, 8 seeds, 40 events, IP-like
+    python scripts/bench_lanes.py --n 40 --events 50 --case s1
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import jaxcrack as jc  # noqa: E402
+
+CASES = {"ip": (1e4, 1e3, 1e-2), "fig2": (1e5, 2e4, 1e-3), "s1": (1e4, 1e3, 1e-3)}
+
+
+def batched(lat, gammas, prm, opts):
+    r = jc.Runner(lat, gammas, prm, options=opts, batched=True, shard=False)
+    useful = bound = 0
+    t = time.perf_counter()
+    while not r.finished:
+        r.step()
+        rec = r.last_record
+        e = np.asarray(rec.p_step_grad_evals) + np.where(rec.flipped, rec.grad_evals, 0)
+        useful += int(e.sum())
+        bound += len(e) * int(e.max())
+    wall = time.perf_counter() - t
+    n = sum(x.n_events for x in r.results())
+    return n, wall, useful / max(bound, 1)
+
+
+def serial(lat, gammas, prm, opts):
+    n, t = 0, time.perf_counter()
+    for g in gammas:
+        n += _one(lat, g, prm, opts)
+    return n, time.perf_counter() - t
+
+
+def _one(lat, g, prm, opts):
+    r = jc.Runner(lat, g, prm, options=opts)
+    while not r.finished:
+        r.step()
+    return r.results()[0].n_events
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--n", type=int, default=24)
+    ap.add_argument("--seeds", type=int, default=8)
+    ap.add_argument("--events", type=int, default=40)
+    ap.add_argument("--case", default="ip", choices=sorted(CASES))
+    ap.add_argument("--out", type=Path, default=Path("docs/benchmarks/lanes.json"))
+    a = ap.parse_args(argv)
+    K, G, dg = CASES[a.case]
+    lat = jc.TriangularLattice(a.n, a.n)
+    prm = jc.Params(K, G, dg)
+    gammas = jnp.stack([jc.random_gamma(s, lat, dg) for s in range(a.seeds)])
+    rows = []
+    for ps in jc.P_SEARCHES:
+        opts = jc.RunOptions(max_events=a.events, p_search=ps)
+        warm = jc.RunOptions(max_events=1, p_search=ps)
+        batched(lat, gammas, prm, warm)
+        _one(lat, gammas[0], prm, warm)
+        nb, wb, util = batched(lat, gammas, prm, opts)
+        ns, ws = serial(lat, gammas, prm, opts)
+        row = dict(p_search=ps, batch_events=nb, batch_wall_s=round(wb, 2),
+                   serial_events=ns, serial_wall_s=round(ws, 2),
+                   batch_events_per_s=round(nb / wb, 2), serial_events_per_s=round(ns / ws, 2),
+                   batch_over_serial=round((nb / wb) / (ns / ws), 3),
+                   utilisation_upper_bound=round(util, 3))  # fmt: skip
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    meta = dict(case=a.case, n=a.n, seeds=a.seeds, events=a.events, jax=jax.__version__,
+                backend=jax.default_backend(), date=time.strftime("%F"))  # fmt: skip
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text(json.dumps(dict(meta=meta, runs=rows), indent=1) + "\n")
+    print("wrote", a.out)
+
+
+if __name__ == "__main__":
+    main()
