@@ -70,6 +70,7 @@ def main(argv=None):
     ap.add_argument("--seeds", type=int, default=8)
     ap.add_argument("--events", type=int, default=40)
     ap.add_argument("--case", default="ip", choices=sorted(CASES))
+    ap.add_argument("--solver", default="auto", choices=jc.SOLVERS)
     ap.add_argument("--out", type=Path, default=Path("docs/benchmarks/lanes.json"))
     a = ap.parse_args(argv)
     K, G, dg = CASES[a.case]
@@ -78,8 +79,8 @@ def main(argv=None):
     gammas = jnp.stack([jc.random_gamma(s, lat, dg) for s in range(a.seeds)])
     rows = []
     for ps in jc.P_SEARCHES:
-        opts = jc.RunOptions(max_events=a.events, p_search=ps)
-        warm = jc.RunOptions(max_events=1, p_search=ps)
+        opts = jc.RunOptions(max_events=a.events, p_search=ps, solver=a.solver)
+        warm = opts.replace(max_events=1)
         batched(lat, gammas, prm, warm)
         _one(lat, gammas[0], prm, warm)
         nb, wb, util = batched(lat, gammas, prm, opts)
@@ -91,8 +92,9 @@ def main(argv=None):
                    utilisation_upper_bound=round(util, 3))  # fmt: skip
         rows.append(row)
         print(json.dumps(row), flush=True)
-    meta = dict(case=a.case, n=a.n, seeds=a.seeds, events=a.events, jax=jax.__version__,
-                backend=jax.default_backend(), date=time.strftime("%F"))  # fmt: skip
+    meta = dict(case=a.case, solver=a.solver, n=a.n, seeds=a.seeds, events=a.events,
+                jax=jax.__version__, backend=jax.default_backend(),
+                date=time.strftime("%F"))  # fmt: skip
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(dict(meta=meta, runs=rows), indent=1) + "\n")
     print("wrote", a.out)

@@ -30,17 +30,19 @@ import jaxcrack as jc  # noqa: E402
 CASES = {"ip": (1e4, 1e3, 1e-2), "fig2": (1e5, 2e4, 1e-3)}
 
 
-def compare(case, n, events, fine, seed=0):
+def compare(case, n, events, fine, seed=0, solver="auto"):
     K, G, dg = CASES[case]
     lat = jc.TriangularLattice(n, n)
     prm = jc.Params(K=K, G=G, dgamma=dg, dp=dg / 500 / fine)
     gamma = jc.random_gamma(seed, lat, dg)
     for s in jc.P_SEARCHES:  # compile both first
-        jc.simulate(lat, gamma, prm, max_events=1, p_search=s, progress=False)
+        jc.simulate(lat, gamma, prm, max_events=1, p_search=s, solver=solver, progress=False)
     runs, wall = {}, {}
     for s in jc.P_SEARCHES:
         t = time.perf_counter()
-        runs[s] = jc.simulate(lat, gamma, prm, max_events=events, p_search=s, progress=False)
+        runs[s] = jc.simulate(
+            lat, gamma, prm, max_events=events, p_search=s, solver=solver, progress=False
+        )
         wall[s] = time.perf_counter() - t
     a, b = runs["step"].events, runs["bisect"].events
     same = all(np.array_equal(getattr(a, f), getattr(b, f)) for f in ("cell", "dry", "p_index"))

@@ -153,3 +153,26 @@ def test_bench_quick(tmp_path):
     assert "#### S1" in text and "#### S4" in text and "Energy + gradient" in text
     for name in solvers:
         assert f"| {name}" in text
+
+
+def test_bench_lanes_and_p_search_scripts(tmp_path):
+    """The two issue-11 harnesses run in-process at a tiny size and report consistent counts:
+    the batch and the serial runs make the same number of flips, the utilisation bound lies in
+    (0, 1], and the two pressure searches give the same flips."""
+    import importlib.util
+
+    def load(name):
+        spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        return mod
+
+    out = tmp_path / "lanes.json"
+    argv = ["--n", "6", "--seeds", "2", "--events", "3", "--solver", "plbfgs", "--out", str(out)]
+    load("bench_lanes").main(argv)
+    for row in json.loads(out.read_text())["runs"]:
+        assert row["batch_events"] == row["serial_events"] == 6
+        assert 0 < row["utilisation_upper_bound"] <= 1
+    row = load("bench_p_search").compare("fig2", 6, 4, 10, solver="plbfgs")
+    assert row["same_flips"] and row["bisect"]["p_step_relaxations"] > 0
+    assert row["bisect"]["p_step_relaxations"] < row["step"]["p_step_relaxations"]
