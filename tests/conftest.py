@@ -8,9 +8,9 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 # inherit it through the environment. Entries are keyed by the HLO, the compile options and
 # the jax/jaxlib versions, so a code change compiles afresh and an entry is never stale; the
 # directory lives in the system temp dir and may be deleted at any time. Executables with host
-# callbacks (RelaxOptions(linear_solver="superlu")) are never written, so those still
-# compile in every process; the default solver is pure JAX and is cached. Set
-# JAX_COMPILATION_CACHE_DIR yourself to use another directory.
+# callbacks (the default solver's SciPy Newton direction, RelaxOptions.linear_solver) are
+# never written, so those still compile in every process. Set JAX_COMPILATION_CACHE_DIR
+# yourself to use another directory.
 os.environ.setdefault(
     "JAX_COMPILATION_CACHE_DIR",
     os.path.join(tempfile.gettempdir(), f"jaxcrack-tests-jax-cache-{os.getuid()}"),

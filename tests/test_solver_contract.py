@@ -30,7 +30,7 @@ LIBRARY = ("jaxopt-lbfgs", "jaxopt-ncg", "optax-lbfgs")
 # under vmap: the preconditioned L-BFGS, the current-stiffness Cholesky, the projected Newton,
 # the continuation), plain projected Newton, and one library adapter. Every other solver is
 # plain JAX while-loops, batched the same way (each compiles a batched program of its own,
-# ~5-15 s). The host (SuperLU) Newton direction under vmap: test_newton_linear_solvers_agree.
+# ~5-15 s). The pure-JAX Newton direction under vmap: test_newton_linear_solvers_agree.
 BATCHED = ("auto", "auto-current", "newton", "jaxopt-lbfgs")
 
 
@@ -152,7 +152,7 @@ def test_tunables_are_fields_of_the_compile_key():
 def test_newton_linear_solvers_agree():
     """The Newton direction from the pure-JAX block Cholesky (the default) and from SciPy's
     sparse LU on the host: the same minimum, to within what gtol allows, in a similar number of
-    iterations, in each regime; and the host solve also runs under vmap (lane by lane)."""
+    iterations, in each regime; and the block Cholesky also runs under vmap."""
     runs = {}
     for ls in jc.LINEAR_SOLVERS:
         opts = jc.RelaxOptions("newton", GTOL, MAXITER, linear_solver=ls)
@@ -169,7 +169,7 @@ def test_newton_linear_solvers_agree():
             s_s = np.asarray(jc.margins(LAT, u_s, p, jnp.ones(LAT.num_cells)))[wet]
             np.testing.assert_allclose(s_b, s_s, rtol=0, atol=1e-10)
             assert abs(int(i_b.iterations) - int(i_s.iterations)) <= 2, case
-    opts = jc.RelaxOptions("newton", GTOL, MAXITER, linear_solver="superlu")
+    opts = jc.RelaxOptions("newton", GTOL, MAXITER, linear_solver="blockchol")
     stack = jax.tree.map(lambda *xs: jnp.stack(xs), *STATES)
 
     @jax.jit
@@ -179,7 +179,7 @@ def test_newton_linear_solvers_agree():
         return free_to_full(LAT, x), info
 
     ub, ib = batched(*stack)
-    for k, (u, info) in enumerate(runs["superlu"]):
+    for k, (u, info) in enumerate(runs["blockchol"]):
         assert bool(ib.converged[k]) == bool(info.converged)
         if bool(info.converged):
             np.testing.assert_allclose(np.asarray(ub[k]), np.asarray(u), rtol=0, atol=1e-9)

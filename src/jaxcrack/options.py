@@ -87,11 +87,14 @@ class RelaxOptions:
     ridge, relative to the largest diagonal entry of the current stiffness (it makes the
     zero-stiffness directions of expanded dry cells invertible). linear_solver: how the
     projected-Newton stages (``"newton"``, and stage 2 of ``"auto"`` and ``"auto-current"``)
-    solve for their direction, one of :data:`LINEAR_SOLVERS`: ``"blockchol"`` (default) the
-    block-tridiagonal Cholesky of :mod:`jaxcrack.blockchol`, pure JAX, so the step is one XLA
-    program that the persistent compilation cache keeps, that vmaps without a host round trip
-    per lane and that runs on a GPU; ``"superlu"`` SciPy's sparse LU on the host through
-    ``jax.pure_callback`` (vmapped lane by lane; never cached on disk).
+    solve for their direction, one of :data:`LINEAR_SOLVERS`: ``"superlu"`` (default) SciPy's
+    sparse LU on the host through ``jax.pure_callback`` (vmapped lane by lane; a program with it
+    is never written to the persistent compilation cache); ``"blockchol"`` the block-tridiagonal
+    Cholesky of :mod:`jaxcrack.blockchol`, pure JAX, so the step is one XLA program that the
+    cache keeps, that vmaps without a host round trip and that runs on a GPU. Its ridge is
+    ``stiffness_ridge`` (1e-8, against SuperLU's 1e-10), which makes its Newton less accurate
+    on soft modes: on a 32x32 IP-like run to dry fraction 0.15, 2 of 298 relaxations did not
+    reach gtol with it and none with SuperLU (docs/benchmarks.md), so it is not the default.
     """
 
     solver: str = "auto"
@@ -101,7 +104,7 @@ class RelaxOptions:
     descent_line_search: bool = True
     armijo_ftol: float = 1e-11
     stiffness_ridge: float = 1e-8
-    linear_solver: str = "blockchol"
+    linear_solver: str = "superlu"
 
     def __post_init__(self):
         if self.linear_solver not in LINEAR_SOLVERS:

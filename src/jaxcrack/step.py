@@ -305,7 +305,8 @@ def over_lanes(f, batched: bool, n_shards: int):
     ``n_shards > 1`` split the lanes over that many local devices with ``shard_map``: each
     device vmaps its own block of lanes. Each block then runs its own while-loops, so a device
     whose lanes converge early does not wait inside the step for the others, and the
-    host callbacks (the SuperLU Newton direction) run on the host thread of each device."""
+    host callbacks (the default SuperLU Newton direction) run on the host thread of each
+    device."""
     if not batched:
         return jax.jit(f)
     f = jax.vmap(f, in_axes=(0, 0, None, None))
