@@ -76,3 +76,26 @@ def test_jit_and_vmap():
     ys = jax.vmap(lambda g: blockchol.apply_inverse(lat, f, g))(g)
     y0 = blockchol.apply_inverse(lat, blockchol.factorize(lat, k, RIDGE), g[0])
     np.testing.assert_allclose(np.asarray(ys[0]), np.asarray(y0), rtol=1e-12, atol=1e-15)
+
+
+def test_refined_solve_solves_the_lightly_regularised_system():
+    """refined_solve reaches SuperLU's system (ridge 1e-10 of the mean diagonal) from the 1e-8
+    factorisation, which alone is off by its ridge on the soft modes; matvec is the assembled
+    operator."""
+    lat, prm, x = _state(6, 5)
+    k = jax.jit(hess_blocks(lat, prm))(x)
+    Kr = _dense(lat, k)
+    K = Kr - RIDGE * np.max(np.diag(Kr)) / (1 + RIDGE) * np.eye(Kr.shape[0])
+    D, L = blockchol.assemble(lat, k)
+    v = np.random.default_rng(1).normal(size=x.shape[0])
+    Kv = np.asarray(blockchol.matvec(D, L, jnp.asarray(v)))
+    np.testing.assert_allclose(Kv, K @ v, rtol=0, atol=1e-12 * np.max(np.abs(K)))
+    A = K + 1e-10 * np.mean(np.diag(K)) * np.eye(K.shape[0])
+    g = jnp.asarray(np.random.default_rng(2).normal(size=x.shape[0]))
+    y = jax.jit(blockchol.refined_solve, static_argnums=0)(lat, k, g, 1e-10, RIDGE)
+    exact = np.linalg.solve(A, np.asarray(g))
+    err, err0 = (
+        np.max(np.abs(np.asarray(z) - exact)) / np.max(np.abs(exact))
+        for z in (y, _solve(lat, k, g))
+    )
+    assert err <= 1e-8 and err < 1e-2 * err0, (err, err0)

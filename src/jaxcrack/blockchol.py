@@ -29,7 +29,7 @@ from jax.scipy.linalg import cho_solve
 
 from .lattice import TriangularLattice
 
-__all__ = ["BlockCholesky", "assemble", "factorize", "apply_inverse"]
+__all__ = ["BlockCholesky", "assemble", "factorize", "apply_inverse", "matvec", "refined_solve"]
 
 
 class BlockCholesky(NamedTuple):
@@ -128,3 +128,58 @@ def apply_inverse(lattice: TriangularLattice, f: BlockCholesky, g):
     x_last = f.Sinv[-1] @ z[-1]
     _, xs = lax.scan(bwd, x_last, (z[:-1], f.Sinv[:-1], f.H), reverse=True)
     return jnp.concatenate([xs, x_last[None]]).reshape(-1)
+
+
+def matvec(D, L, x):
+    """``K x`` for the block-tridiagonal ``K`` of :func:`assemble` (``D (R, w, w)``, ``L (R - 1,
+    w, w)`` with ``L[i]`` the block of rows ``i + 1``, columns ``i``) and ``x (R w,)``."""
+    R, w = D.shape[0], D.shape[-1]
+    xb = x.reshape(R, w)
+    y = jnp.einsum("rij,rj->ri", D, xb)
+    y = y.at[1:].add(jnp.einsum("rij,rj->ri", L, xb[:-1]))
+    y = y.at[:-1].add(jnp.einsum("rji,rj->ri", L, xb[1:]))
+    return y.reshape(-1)
+
+
+def refined_solve(lattice: TriangularLattice, k_elem, g, ridge, factor_ridge, maxiter=30):
+    """Solve ``(K + ridge * mean_diag * I) x = g`` (SuperLU's regularisation in
+    :func:`jaxcrack.newton.sparse_solve`) by conjugate gradients preconditioned with the
+    factorisation of ``K + factor_ridge * max_diag * I``, from that factorisation's solution.
+
+    The factorisation needs the larger ``factor_ridge`` to stay definite in rounding; the CG
+    steps remove its bias on the soft modes, where ``x`` would otherwise be too short. The
+    preconditioned operator has its spectrum in ``[ridge/factor_ridge, 1]`` roughly, so a few
+    dozen steps reach the rounding level. Stops at ``|r| <= 1e-13 |g|`` or ``maxiter`` steps."""
+    D, L = assemble(lattice, k_elem)
+    f = factorize(lattice, k_elem, factor_ridge)
+    shift = ridge * jnp.maximum(jnp.mean(jnp.diagonal(D, axis1=-2, axis2=-1)), 1e-300)
+
+    def A(x):
+        return matvec(D, L, x) + shift * x
+
+    def M(r):
+        return apply_inverse(lattice, f, r)
+
+    x = M(g)
+    r = g - A(x)
+    z = M(r)
+    tol = 1e-13 * jnp.linalg.norm(g)
+
+    def cond(c):
+        x, r, z, d, rz, j = c
+        return (jnp.linalg.norm(r) > tol) & (j < maxiter) & (rz > 0)
+
+    def body(c):
+        x, r, z, d, rz, j = c
+        Ad = A(d)
+        alpha = rz / jnp.vdot(d, Ad)
+        x = x + alpha * d
+        r = r - alpha * Ad
+        z = M(r)
+        rz_new = jnp.vdot(r, z)
+        d = z + (rz_new / jnp.where(rz > 0, rz, 1.0)) * d
+        return x, r, z, d, rz_new, j + 1
+
+    rz = jnp.vdot(r, z)
+    x, *_ = lax.while_loop(cond, body, (x, r, z, z, rz, jnp.array(0)))
+    return x

@@ -91,10 +91,11 @@ class RelaxOptions:
     sparse LU on the host through ``jax.pure_callback`` (vmapped lane by lane; a program with it
     is never written to the persistent compilation cache); ``"blockchol"`` the block-tridiagonal
     Cholesky of :mod:`jaxcrack.blockchol`, pure JAX, so the step is one XLA program that the
-    cache keeps, that vmaps without a host round trip and that runs on a GPU. Its ridge is
-    ``stiffness_ridge`` (1e-8, against SuperLU's 1e-10), which makes its Newton less accurate
-    on soft modes: on a 32x32 IP-like run to dry fraction 0.15, 2 of 298 relaxations did not
-    reach gtol with it and none with SuperLU (docs/benchmarks.md), so it is not the default.
+    cache keeps, that vmaps without a host round trip and that runs on a GPU. It factors with
+    the ridge ``stiffness_ridge`` (1e-8; at SuperLU's 1e-10 the factorisation can lose
+    definiteness) and then solves SuperLU's system by CG preconditioned with that factorisation
+    (:func:`jaxcrack.blockchol.refined_solve`). Not the default yet: its CG steps cost wall time
+    (docs/benchmarks.md, "Newton direction").
     """
 
     solver: str = "auto"

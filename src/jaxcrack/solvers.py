@@ -177,12 +177,14 @@ def _plbfgs_restart(pb, x0, opts):
     return x, relax_info(it, nge, gn, x, opts.gtol)
 
 
-def _blockchol_solve(lattice, ridge):
+def _blockchol_solve(lattice, factor_ridge):
     # The block Thomas elimination forms explicit Schur-complement inverses; with a ridge of
     # 1e-10 (SuperLU's) one of them can lose definiteness in rounding (NaN directions, measured
-    # at 16x16, K = 1e5), with stiffness_ridge = 1e-8 the relative residual is 1e-10.
-    def solve(k, g, _ridge):
-        return blockchol.apply_inverse(lattice, blockchol.factorize(lattice, k, ridge), g)
+    # at 16x16, K = 1e5). So the factorisation takes stiffness_ridge (1e-8), and CG steps
+    # preconditioned by it solve SuperLU's system: with the factorisation alone, its bias on
+    # soft modes left 2 of 298 relaxations at max|grad| ~1e-7 (32x32 IP-like, docs/benchmarks.md).
+    def solve(k, g, ridge):
+        return blockchol.refined_solve(lattice, k, g, ridge, factor_ridge)
 
     return solve
 
