@@ -56,7 +56,7 @@ ON_NONCONVERGENCE = ("warn", "raise", "stop")
 # How the step finds the next unstable grid pressure (RunOptions.p_search).
 P_SEARCHES = ("step", "bisect")
 # The direct solvers of the Newton direction (RelaxOptions.linear_solver).
-LINEAR_SOLVERS = ("blockchol", "superlu")
+LINEAR_SOLVERS = ("superlu", "blockchol")
 STARTS = ("onset", "zero")
 
 
@@ -83,9 +83,10 @@ class RelaxOptions:
     hands over to Newton. descent_line_search: the in-house L-BFGS line search also tests the
     energy decrease (Armijo); ``False`` restores the derivative-only search (scripts/
     s3_diagnosis.py compares them). armijo_ftol: the Armijo slack relative to ``1 + |J~|``,
-    about 1000x the rounding error of ``J~`` at 40x40. stiffness_ridge: ``"auto-current"``'s
-    ridge, relative to the largest diagonal entry of the current stiffness (it makes the
-    zero-stiffness directions of expanded dry cells invertible). linear_solver: how the
+    about 1000x the rounding error of ``J~`` at 40x40. stiffness_ridge: the ridge of every
+    block-Cholesky factorisation (``"auto-current"``'s preconditioner, the ``"blockchol"``
+    Newton direction), relative to the largest diagonal entry of the current stiffness (it
+    makes the zero-stiffness directions of expanded dry cells invertible). linear_solver: how the
     projected-Newton stages (``"newton"``, and stage 2 of ``"auto"`` and ``"auto-current"``)
     solve for their direction, one of :data:`LINEAR_SOLVERS`: ``"superlu"`` (default) SciPy's
     sparse LU on the host through ``jax.pure_callback`` (vmapped lane by lane; a program with it

@@ -64,7 +64,7 @@ from .files import (
     sha256_bytes,
     utc_now,
 )
-from .options import DEFAULT_GTOL, OMITTED_AT_DEFAULT, RUN_OPTION_NAMES, stored_options
+from .options import DEFAULT_GTOL, OMITTED_AT_DEFAULT, RUN_OPTION_NAMES
 from .schema import COLUMNS, STOP_REASONS, checkpoint_key
 
 __all__ = [
@@ -534,7 +534,7 @@ def save_run(result, path, *, overwrite: bool = False) -> Path:
         raise RunDirError(f"{path} already holds a run; pass overwrite=True to replace it")
     if overwrite:
         remove_run_files(path)
-    options = stored_options({k: None for k in RUN_OPTION_NAMES if k not in OMITTED_AT_DEFAULT})
+    options = {k: None for k in RUN_OPTION_NAMES if k not in OMITTED_AT_DEFAULT}
     options.update(solver=result.solver, gtol=float(result.gtol))
     manifest, gamma_bytes = new_manifest(
         result.lattice, result.params, result.gamma, None, options, {"keep": 2}, result.versions

@@ -4,7 +4,9 @@ One call of :func:`advance`:
 
 1. while no interface cell is unstable: raise ``p`` by one grid step ``dp`` and relax (P1);
    the warm start is the old state scaled by ``(p_new/p_old)^(1/nu)``, which is the exact
-   relaxed state of the homogeneous energy at fixed phi, so these relaxations are short;
+   relaxed state of the homogeneous energy at fixed phi, so these relaxations are short
+   (``p_search="bisect"`` tries 1, 2, 4, ... steps ahead and bisects instead, see
+   :func:`advance`);
 2. flip the most unstable interface cell (:mod:`jaxcrack.flip_rule`) and relax again.
 
 Both are passes of one ``while_loop`` around one relaxation call, so the solver is traced and
