@@ -102,10 +102,8 @@ def test_relax_contract(solver):
             assert int(info2.iterations) == 0 and np.array_equal(np.asarray(u2), np.asarray(u))
 
 
-@pytest.mark.parametrize("solver", BATCHED)
-def test_relax_jit_vmap_equals_loop(solver):
-    opts = jc.RelaxOptions(solver, GTOL, MAXITER)
-    loop = _loop(solver)  # the relaxations test_relax_contract compiled
+def _relax_states_batched(opts):
+    """``relax_free`` under ``jit(vmap)`` over the three STATES at once: ``(u (3, N, 2), info)``."""
     stack = jax.tree.map(lambda *xs: jnp.stack(xs), *STATES)
 
     @jax.jit
@@ -114,7 +112,14 @@ def test_relax_jit_vmap_equals_loop(solver):
         x, info = relax_free(LAT, full_to_free(LAT, u0), phi, p, prm, opts)
         return free_to_full(LAT, x), info
 
-    ub, ib = batched(*stack)
+    return batched(*stack)
+
+
+@pytest.mark.parametrize("solver", BATCHED)
+def test_relax_jit_vmap_equals_loop(solver):
+    opts = jc.RelaxOptions(solver, GTOL, MAXITER)
+    loop = _loop(solver)  # the relaxations test_relax_contract compiled
+    ub, ib = _relax_states_batched(opts)
     for k, (u, info) in enumerate(loop):
         assert bool(ib.converged[k]) == bool(info.converged)
         if bool(info.converged):
@@ -170,15 +175,7 @@ def test_newton_linear_solvers_agree():
             np.testing.assert_allclose(s_b, s_s, rtol=0, atol=1e-10)
             assert abs(int(i_b.iterations) - int(i_s.iterations)) <= 2, case
     opts = jc.RelaxOptions("newton", GTOL, MAXITER, linear_solver="blockchol")
-    stack = jax.tree.map(lambda *xs: jnp.stack(xs), *STATES)
-
-    @jax.jit
-    @jax.vmap
-    def batched(u0, phi, p, prm):
-        x, info = relax_free(LAT, full_to_free(LAT, u0), phi, p, prm, opts)
-        return free_to_full(LAT, x), info
-
-    ub, ib = batched(*stack)
+    ub, ib = _relax_states_batched(opts)
     for k, (u, info) in enumerate(runs["blockchol"]):
         assert bool(ib.converged[k]) == bool(info.converged)
         if bool(info.converged):

@@ -29,7 +29,15 @@ from jax.scipy.linalg import cho_solve
 
 from .lattice import TriangularLattice
 
-__all__ = ["BlockCholesky", "assemble", "factorize", "apply_inverse", "matvec", "refined_solve"]
+__all__ = [
+    "BlockCholesky",
+    "assemble",
+    "factorize",
+    "factorize_blocks",
+    "apply_inverse",
+    "matvec",
+    "refined_solve",
+]
 
 
 class BlockCholesky(NamedTuple):
@@ -83,7 +91,11 @@ def assemble(lattice: TriangularLattice, k_elem):
 
 def factorize(lattice: TriangularLattice, k_elem, ridge) -> BlockCholesky:
     """Factor ``K + ridge * max_diag * I`` (``K`` assembled from ``k_elem (M, 6, 6)``, PSD)."""
-    D, L = assemble(lattice, k_elem)
+    return factorize_blocks(*assemble(lattice, k_elem), ridge)
+
+
+def factorize_blocks(D, L, ridge) -> BlockCholesky:
+    """:func:`factorize` from the assembled blocks ``(D, L)`` of :func:`assemble`."""
     w = D.shape[-1]
     eye = jnp.eye(w, dtype=D.dtype)
     dmax = jnp.max(jnp.diagonal(D, axis1=-2, axis2=-1))
@@ -151,7 +163,7 @@ def refined_solve(lattice: TriangularLattice, k_elem, g, ridge, factor_ridge, ma
     preconditioned operator has its spectrum in ``[ridge/factor_ridge, 1]`` roughly, so a few
     dozen steps reach the rounding level. Stops at ``|r| <= 1e-13 |g|`` or ``maxiter`` steps."""
     D, L = assemble(lattice, k_elem)
-    f = factorize(lattice, k_elem, factor_ridge)
+    f = factorize_blocks(D, L, factor_ridge)
     shift = ridge * jnp.maximum(jnp.mean(jnp.diagonal(D, axis1=-2, axis2=-1)), 1e-300)
 
     def A(x):

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .options import OMITTED_AT_DEFAULT, P_SEARCHES, RUN_OPTION_NAMES, RunOptions
+from .options import P_SEARCHES, RUN_OPTION_NAMES, RunOptions, restored_options
 
 __all__ = [
     "RUN_KEYS",
@@ -179,4 +179,5 @@ def sim_options(opts) -> dict:
     """The run options (:data:`~jaxcrack.options.RUN_OPTION_NAMES`) of merged options, as the
     keywords of :func:`jaxcrack.runloop.simulate_to_dir` (a sweep point hashed without an
     option of :data:`~jaxcrack.options.OMITTED_AT_DEFAULT` has it at its default)."""
-    return {k: opts[k] if k in opts else OMITTED_AT_DEFAULT[k] for k in RUN_OPTION_NAMES}
+    opts = restored_options(opts)
+    return {k: opts[k] for k in RUN_OPTION_NAMES}

@@ -80,5 +80,8 @@ def combine_info(first: RelaxInfo, then: RelaxInfo) -> RelaxInfo:
 def no_relaxation() -> RelaxInfo:
     """The :class:`RelaxInfo` of a relaxation that was not needed (nothing flipped)."""
     return RelaxInfo(
-        jnp.zeros((), jnp.int64), jnp.zeros((), jnp.int64), jnp.zeros((), jnp.float64), True
+        jnp.zeros((), jnp.int64),
+        jnp.zeros((), jnp.int64),
+        jnp.zeros((), jnp.float64),
+        jnp.ones((), jnp.bool_),
     )

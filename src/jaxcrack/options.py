@@ -26,6 +26,7 @@ __all__ = [
     "P_SEARCHES",
     "OMITTED_AT_DEFAULT",
     "stored_options",
+    "restored_options",
     "DEFAULT_GTOL",
     "DEFAULT_MAXITER",
     "RelaxOptions",
@@ -229,3 +230,9 @@ OMITTED_AT_DEFAULT = {"p_search": "step"}
 def stored_options(d: dict) -> dict:
     """``d`` without the options of :data:`OMITTED_AT_DEFAULT` that hold their default."""
     return {k: v for k, v in d.items() if OMITTED_AT_DEFAULT.get(k, object()) != v}
+
+
+def restored_options(d: dict) -> dict:
+    """``d`` with the options of :data:`OMITTED_AT_DEFAULT` it lacks at their defaults (the
+    inverse of :func:`stored_options`)."""
+    return {**OMITTED_AT_DEFAULT, **d}

@@ -64,7 +64,7 @@ from .files import (
     sha256_bytes,
     utc_now,
 )
-from .options import DEFAULT_GTOL, OMITTED_AT_DEFAULT, RUN_OPTION_NAMES
+from .options import DEFAULT_GTOL, OMITTED_AT_DEFAULT, RUN_OPTION_NAMES, restored_options
 from .schema import COLUMNS, STOP_REASONS, checkpoint_key
 
 __all__ = [
@@ -331,12 +331,7 @@ def check_expected(path, manifest: dict, expect: dict | None) -> None:
     if not expect:
         return
     given = {k: v for k, v in expect.items() if v is not None}
-    have = {
-        **manifest["lattice"],
-        **manifest["params"],
-        **OMITTED_AT_DEFAULT,
-        **manifest["options"],
-    }
+    have = {**manifest["lattice"], **manifest["params"], **restored_options(manifest["options"])}
     unknown = sorted(set(given) - set(have))
     if unknown:
         raise RunDirError(f"unknown run settings {unknown}")

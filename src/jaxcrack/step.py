@@ -91,10 +91,11 @@ StepRecord.__doc__ = (
 
 class _Pass(NamedTuple):
     # The carry of advance's loop. (u_lo, k_lo): the last stable relaxed state; hi: the lowest
-    # tried unstable grid index (-1: none yet), u_hi its state and (cell, margin) its flip
-    # candidate; step: the next trial offset from k_lo; any_u: hi is the first unstable index,
-    # so the next pass flips; u_flip, info: the relaxed state after the flip and its RelaxInfo;
-    # n, nge, conv: the count, gradient evaluations and convergence of the search relaxations.
+    # tried unstable grid index (-1: none yet), u_hi its state (after the flip pass: the relaxed
+    # flipped state) and (cell, margin) its flip candidate; step: the next trial offset from
+    # k_lo; any_u: hi is the first unstable index, so the next pass flips; info: the RelaxInfo
+    # of the flip pass; n, nge, conv: the count, gradient evaluations and convergence of the
+    # search relaxations.
     u_lo: jax.Array
     k_lo: jax.Array
     u_hi: jax.Array
@@ -105,7 +106,6 @@ class _Pass(NamedTuple):
     cell: jax.Array
     margin: jax.Array
     flipped: jax.Array
-    u_flip: jax.Array
     info: RelaxInfo
     n: jax.Array
     nge: jax.Array
@@ -195,7 +195,7 @@ def advance(
         return _Pass(
             u_lo=jnp.where(stable, u_new, c.u_lo),
             k_lo=k_lo,
-            u_hi=jnp.where(found, u_new, c.u_hi),
+            u_hi=jnp.where(found | c.any_u, u_new, c.u_hi),
             hi=hi,
             step=jnp.where(stable & (c.hi < 0), c.step * growth, c.step),
             phi=jnp.where(searching, c.phi, flipped_phi),
@@ -203,7 +203,6 @@ def advance(
             cell=jnp.where(found, cell_j, c.cell),
             margin=jnp.where(found, margin_j, c.margin),
             flipped=c.any_u,
-            u_flip=jnp.where(searching, c.u_flip, u_new),
             info=jax.tree.map(lambda a, b: jnp.where(searching, b, a), info, c.info),
             n=c.n + searching.astype(c.n.dtype),
             nge=c.nge + jnp.where(searching, info.grad_evals, 0),
@@ -226,8 +225,7 @@ def advance(
             cell=cell0,
             margin=margin0,
             flipped=jnp.array(False),
-            u_flip=state.u,
-            info=jax.tree.map(lambda a: jnp.asarray(a, jnp.result_type(a)), no_relaxation()),
+            info=no_relaxation(),
             n=jnp.array(0),
             nge=jnp.array(0, jnp.int64),
             conv=jnp.array(True),
@@ -238,7 +236,7 @@ def advance(
     n_ps, nge_ps, conv_ps = c.n, c.nge, c.conv
     # After a flip: the relaxed flipped state at hi. Without one: the last stable state, and
     # the record names the candidate there, as it always has.
-    u_new = jnp.where(flip, c.u_flip, c.u_lo)
+    u_new = jnp.where(flip, c.u_hi, c.u_lo)
     k = jnp.where(flip, c.hi, c.k_lo)
     _, cell_end, margin_end = most_unstable(lattice, u_new, phi, p_of(k), gamma)
     cell = jnp.where(flip, c.cell, cell_end)

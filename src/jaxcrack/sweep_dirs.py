@@ -18,7 +18,7 @@ from pathlib import Path
 
 from . import checkpoints, rundir
 from .files import atomic_write, file_sha256, json_bytes, utc_now
-from .options import OMITTED_AT_DEFAULT, RUN_OPTION_NAMES
+from .options import RUN_OPTION_NAMES, restored_options
 from .sweep_spec import FORMAT_VERSION, POINT_FORMAT, Point, SpecError, SweepSpec, canonical_json
 
 __all__ = [
@@ -102,7 +102,8 @@ def expected_settings(params: dict) -> dict:
     :func:`jaxcrack.rundir.check_expected`)."""
     keys = ("nx", "ny", "K", "G", "dgamma", "nu", "b", "dp", *RUN_OPTION_NAMES)
     # A point hashed without an option of OMITTED_AT_DEFAULT has it at its default.
-    return {k: params.get(k, OMITTED_AT_DEFAULT.get(k)) for k in keys}
+    params = restored_options(params)
+    return {k: params[k] for k in keys}
 
 
 def verify_seed_dir(run_dir, params: dict, seed: int) -> tuple[bool, str | None]:

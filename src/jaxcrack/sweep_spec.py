@@ -33,7 +33,7 @@ from .config import (
     default_snapshot_every,
 )
 from .disorder import SEED_MAX
-from .options import OMITTED_AT_DEFAULT
+from .options import stored_options
 from .runloop import check_cadence
 
 __all__ = [
@@ -255,8 +255,6 @@ def _canonical(opts: dict, where: str) -> dict:
             continue
         kind = RUN_KEYS[key][0]
         v = o[key]
-        if key in OMITTED_AT_DEFAULT and v == OMITTED_AT_DEFAULT[key]:
-            continue  # so the hashes of points made before this option existed hold
         if key == "dp":
             v = float(params.dp)  # resolved default, so dp omitted == dp = dgamma/500
         if v is None:
@@ -268,6 +266,8 @@ def _canonical(opts: dict, where: str) -> dict:
             canon[key] = v
         else:
             canon[key] = kind(v)
+    # So the hashes of points made before an option of OMITTED_AT_DEFAULT existed hold.
+    canon = stored_options(canon)
     canon["seeds"] = list(o["seeds"])
     return canon
 
