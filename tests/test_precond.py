@@ -70,6 +70,34 @@ def test_preconditioner_is_positive_definite_in_shear_band_regime():
     assert np.linalg.eigvalsh(0.5 * (P + P.T)).min() > 0
 
 
+@pytest.mark.parametrize("K,G", [(1e4, 1e3), (1e5, 2e4), (1e3, 1e3)])
+def test_closed_form_psd_hessian_equals_projected_autodiff_hessian(K, G):
+    """psd_gradient_hessians (closed form) equals the eigen-projection of jax.hessian's H_D,
+    where f~_e is convex and where it is not (the shear-band case K = G has negative
+    curvature, and larger strains reach the kink band of g), and at the special gradients:
+    pure volume change (no deviator), uniaxial, a pure rotation, zero."""
+    rng = np.random.default_rng(0)
+    D = np.concatenate([rng.normal(size=(300, 2, 2)) * s for s in (1e-4, 1e-2, 0.5)])
+    special = [np.eye(2) * 0.01, -np.eye(2) * 0.01, np.diag([0.01, 0.0]), [[0, 0.01], [-0.01, 0]]]
+    D = jnp.asarray(np.concatenate([D, np.asarray(special, float), np.zeros((1, 2, 2))]))
+
+    @jax.jit
+    def both(D):
+        def ref(d):
+            return precond._psd(precond.gradient_hessian(d, K, G, 2.0, 1.0))
+
+        raw = jax.vmap(lambda d: precond.gradient_hessian(d, K, G, 2.0, 1.0))(D)
+        new = precond.psd_gradient_hessians(D, K, G, 2.0, 1.0)
+        return jax.vmap(ref)(D), new, jnp.linalg.eigvalsh(raw.reshape(-1, 4, 4))[:, 0]
+
+    ref, new, lowest = both(D)
+    scale = np.max(np.abs(np.asarray(ref)), axis=(1, 2, 3, 4))
+    err = np.max(np.abs(np.asarray(new - ref)), axis=(1, 2, 3, 4))
+    assert np.all(err <= 1e-13 * np.maximum(scale, 1e-300)), err.max()
+    if K == G:
+        assert np.sum(np.asarray(lowest) < 0) > 50  # the projection was exercised
+
+
 def test_default_solver_reaches_plain_lbfgs_flip_sequence():
     """The default (preconditioned) solver reaches the same local minima as plain descent."""
     for K, G in ((1e4, 1e3), (1e5, 2e4)):

@@ -33,6 +33,7 @@ __all__ = [
     "BlockFactor",
     "gradient_hessian",
     "uniform_gradient_hessian",
+    "psd_gradient_hessians",
     "cell_gradient_hessians",
     "strip_average",
     "factorize",
@@ -83,13 +84,73 @@ def uniform_gradient_hessian(lattice: TriangularLattice, p, params):
     return jnp.broadcast_to(H, (lattice.nx - 1, 2) + H.shape)
 
 
+def psd_gradient_hessians(D, K, G, nu: float, b: float):
+    """``H_D`` of :func:`gradient_hessian` projected onto its PSD part, in closed form, for
+    displacement gradients ``D (..., 2, 2)``: ``(..., 2, 2, 2, 2)``.
+
+    ``f~_e`` depends on ``D`` through ``tr U`` and ``|U - tr U/2 I|^2`` only (eq. fe). In the
+    orthonormal basis of gradient space ``q_a = (I)/sqrt2`` (volume), ``q_n`` (the direction of
+    the current deviator in the plane of the two shear modes), ``q_perp`` (the other shear
+    mode) and the rotation, the Hessian is block diagonal: a 2x2 block on ``(q_a, q_n)``, the
+    eigenvalue ``2 de/d|dev|^2`` on ``q_perp`` and 0 on the rotation. So the projection needs
+    one closed-form 2x2 eigen-decomposition per cell instead of a batched 4x4 ``eigh``, which
+    took 70 % of the Newton-matrix assembly at 32x32 (3.1 of 4.6 ms on the CPU). Equal to
+    ``_psd(gradient_hessian(D))`` up to rounding (tests/test_precond.py).
+    """
+    r2 = np.sqrt(2.0)
+    d00, d01, d10, d11 = D[..., 0, 0], D[..., 0, 1], D[..., 1, 0], D[..., 1, 1]
+    tr = d00 + d11
+    b1, b2 = (d00 - d11) / r2, (d01 + d10) / r2
+    dev2 = b1**2 + b2**2
+
+    def e(v):
+        return elastic_density(v[0], v[1], K, G, nu, b)
+
+    v = jnp.stack([tr, dev2], axis=-1).reshape(-1, 2)
+    de = jax.vmap(jax.grad(e))(v).reshape(tr.shape + (2,))
+    he = jax.vmap(jax.hessian(e))(v).reshape(tr.shape + (2, 2))
+    e2, e11, e12, e22 = de[..., 1], he[..., 0, 0], he[..., 0, 1], he[..., 1, 1]
+    rho = jnp.sqrt(dev2)
+    pos = rho > 0
+    rs = jnp.where(pos, rho, 1.0)
+    n1, n2 = jnp.where(pos, b1 / rs, 1.0), jnp.where(pos, b2 / rs, 0.0)
+    # The (volume, deviator) block [[a, c], [c, d]] and its projection from the eigenvalues:
+    # B+ = l1 P1 + l2 (I - P1) with the projector P1 = (B - l2 I) / (l1 - l2).
+    a, c, d = 2.0 * e11, 2.0 * r2 * e12 * rho, 2.0 * e2 + 4.0 * e22 * dev2
+    m, h = 0.5 * (a + d), jnp.sqrt((0.5 * (a - d)) ** 2 + c**2)
+    l1, l2 = jnp.maximum(m + h, 0.0), jnp.maximum(m - h, 0.0)
+    split = h > 0
+    hs = jnp.where(split, 2.0 * h, 1.0)
+    w = (l1 - l2) / hs  # weight of (B - (m - h) I) in B+
+    same = jnp.maximum(m, 0.0)
+    aa = jnp.where(split, l2 + w * (a - (m - h)), same)
+    dd = jnp.where(split, l2 + w * (d - (m - h)), same)
+    ac = jnp.where(split, w * c, 0.0)
+    lp = jnp.maximum(2.0 * e2, 0.0)
+    z = jnp.zeros_like(tr)
+    qa = jnp.stack([z + 1.0, z, z, z + 1.0], axis=-1) / r2
+    qn = jnp.stack([n1, n2, n2, -n1], axis=-1) / r2
+    qp = jnp.stack([-n2, n1, n1, n2], axis=-1) / r2
+
+    def outer(x, y):
+        return x[..., :, None] * y[..., None, :]
+
+    H = (
+        aa[..., None, None] * outer(qa, qa)
+        + ac[..., None, None] * (outer(qa, qn) + outer(qn, qa))
+        + dd[..., None, None] * outer(qn, qn)
+        + lp[..., None, None] * outer(qp, qp)
+    )
+    return H.reshape(tr.shape + (2, 2, 2, 2))
+
+
 def cell_gradient_hessians(lattice: TriangularLattice, u, params):
-    """Per-cell ``H_D`` at displacements ``u (N, 2)``: ``(M, 2, 2, 2, 2)``, PSD-projected."""
+    """Per-cell ``H_D`` at displacements ``u (N, 2)``: ``(M, 2, 2, 2, 2)``, PSD-projected
+    (:func:`psd_gradient_hessians`)."""
     from .mechanics import displacement_gradient
 
     D = displacement_gradient(lattice, u)
-    H = jax.vmap(lambda d: gradient_hessian(d, params.K, params.G, params.nu, params.b))(D)
-    return _psd(H)
+    return psd_gradient_hessians(D, params.K, params.G, params.nu, params.b)
 
 
 def strip_average(lattice: TriangularLattice, H_cells, floor):
