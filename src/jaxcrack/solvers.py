@@ -256,9 +256,28 @@ def _auto_newton(pb, x0, opts, previous):
 
 
 def _auto_continue(pb, x0, opts, previous):
-    # The rest of the budget after the descent stage and Newton's iterations.
-    budget = jnp.maximum(opts.iteration_cap - opts.auto_switch - previous.iterations, 1)
-    return _plbfgs_stage(pb, x0, opts, budget)
+    """Where Newton stalled: L-BFGS preconditioned by the current stiffness (rebuilt where it
+    stalls) for up to ``auto_switch`` iterations, then, if that did not converge either, the
+    uniform-operator L-BFGS of stage 1 for the rest of the ``maxiter`` budget.
+
+    Stage 1 has already failed with the uniform operator, and late in a run, with a large dry
+    region, that operator is a poor one: measured on the IP-like 32x32 run (event 508, dry
+    fraction 0.26, docs/benchmarks.md "Whole runs, one core"), the uniform continuation ended
+    at max|grad| 3.5e-8 after 20000 iterations, the current-stiffness L-BFGS converged in 212
+    (1209 evaluations). The uniform continuation stays as the last resort (the shear-band
+    events of S3 converged with it)."""
+    cap = opts.iteration_cap
+    first = jnp.maximum(
+        jnp.minimum(opts.auto_switch, cap - opts.auto_switch - previous.iterations), 1
+    )
+    x, info = _current_descent(pb, x0, opts, previous, first)
+
+    def more(x):
+        budget = jnp.maximum(cap - opts.auto_switch - previous.iterations - info.iterations, 1)
+        x2, info2 = _plbfgs_stage(pb, x, opts, budget)
+        return jnp.where(info2.grad_norm < info.grad_norm, x2, x), combine_info(info, info2)
+
+    return lax.cond(info.converged, lambda x: (x, info), more, x)
 
 
 _AUTO_TAIL = fallback(_auto_newton, _auto_continue)
@@ -280,8 +299,9 @@ def auto(pb: Problem, x0, opts: RelaxOptions):
        measured);
     2. if not converged (the shear-band regime), projected Newton with direct solves
        (``opts.linear_solver``) from the descended state, up to 50 iterations;
-    3. if Newton stalls, the L-BFGS of stage 1 again from Newton's state, for the rest of the
-       ``maxiter`` budget.
+    3. if Newton stalls, L-BFGS preconditioned by the current stiffness from Newton's state
+       for up to ``opts.auto_switch`` iterations, and if that fails too the L-BFGS of stage 1
+       for the rest of the ``maxiter`` budget (:func:`_auto_continue`).
 
     Measured on the first S3 event at 40x40 (K = G = 1e3, docs/benchmarks.md): the minimum has
     about 150 wet shear-band cells with ``b tr U`` between 0.9 and 1, within ``1e-6`` in tr U of
