@@ -9,17 +9,26 @@ default); where they part, the first differing event. The cost of one ``auto-cur
 factorisation is measured in gradient equivalents (wall time of a factorisation divided by that
 of one value-and-gradient evaluation, medians of interleaved calls).
 
-Resumable: each finished run is stored in ``--cache`` (one .npz per case and solver) and not
-recomputed; the summary JSON is rewritten at the end.
+A run is named by a *spec*: a solver name, optionally followed by ``:field=value`` pairs of
+:class:`jaxcrack.RelaxOptions` (``auto:linear_solver=blockchol:auto_switch=100``), so the
+same harness compares Newton's linear solver, the switch point and the forcing of the Newton
+direction on whole runs.
+
+Resumable: each finished run is stored in ``--cache`` (one .npz per case and spec) and not
+recomputed; the summary JSON is rewritten at the end. Wall times of runs taken from the cache
+come from the process that made them (``pid`` in the JSON).
 
     python scripts/bench_late.py                       # both cases, auto vs auto-current
     python scripts/bench_late.py --cases ip --dry 0.1  # a quicker look
+    python scripts/bench_late.py --solvers auto auto:linear_solver=blockchol:auto_switch=100
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import os
 import time
 from pathlib import Path
 
@@ -42,17 +51,43 @@ CASES = {
 BANDS = ((0.0, 0.02), (0.02, 0.05), (0.05, 0.1), (0.1, 0.2), (0.2, 0.3), (0.3, 1.0))
 
 
-def run_one(case, solver, n, dry, seed, cache: Path):
-    f = cache / f"{case}-{n}x{n}-s{seed}-dry{dry:g}-{solver}.npz"
+def relax_options(spec: str) -> jc.RelaxOptions:
+    """``"auto:linear_solver=blockchol:auto_switch=100"`` -> the RelaxOptions it names."""
+    name, *pairs = spec.split(":")
+    types = {f.name: f.type for f in dataclasses.fields(jc.RelaxOptions)}
+    kw = {}
+    for pair in pairs:
+        key, _, value = pair.partition("=")
+        if key not in types or key == "solver":
+            raise SystemExit(f"spec {spec!r}: {key!r} is not a RelaxOptions field")
+        t = types[key]
+        if "bool" in str(t):
+            kw[key] = value.lower() in ("1", "true", "yes")
+        elif "int" in str(t):
+            kw[key] = int(value)
+        elif "float" in str(t):
+            kw[key] = float(value)
+        else:
+            kw[key] = value
+    return jc.RelaxOptions(name, **kw)
+
+
+def run_one(case, spec, n, dry, seed, cache: Path):
+    f = cache / f"{case}-{n}x{n}-s{seed}-dry{dry:g}-{spec.replace(':', '_')}.npz"
     if f.exists():
         z = np.load(f)
         return {k: z[k] for k in z.files}
     lat = jc.TriangularLattice(n, n)
     prm = jc.Params(**CASES[case])
     gamma = jc.random_gamma(seed, lat, prm.dgamma)
+    ro = relax_options(spec)
+    opts = jc.RunOptions(stop_dry_fraction=dry, solver=ro.solver, gtol=ro.gtol, maxiter=ro.maxiter)
+    runner = jc.Runner(lat, gamma, prm, options=opts, relax_options=ro)
     t0 = time.perf_counter()
-    res = jc.simulate(lat, gamma, prm, stop_dry_fraction=dry, solver=solver, progress=False)
+    while not runner.finished:
+        runner.step()
     wall = time.perf_counter() - t0
+    res = runner.results()[0]
     ev, ob = res.events, res.observables
     out = dict(
         cell=ev.cell,
@@ -65,6 +100,7 @@ def run_one(case, solver, n, dry, seed, cache: Path):
         dry_fraction=ob.dry_fraction,
         wall_s=np.asarray(wall),
         stop_reason=np.asarray(res.stop_reason),
+        pid=np.asarray(os.getpid()),
         u=res.u,
         phi=res.phi,
         p=np.asarray(res.p),
@@ -139,7 +175,12 @@ def factor_cost(n, case, rounds=20):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", default="ip,fig2")
-    ap.add_argument("--solvers", default="auto,auto-current")
+    ap.add_argument(
+        "--solvers",
+        nargs="+",
+        default=["auto", "auto-current"],
+        help="specs: solver[:field=value...] of RelaxOptions; the first is the reference",
+    )
     ap.add_argument("--n", type=int, default=32)
     ap.add_argument("--dry", type=float, default=0.3)
     ap.add_argument("--seed", type=int, default=0)
@@ -147,7 +188,9 @@ def main(argv=None):
     ap.add_argument("--out", default="docs/benchmarks/late_stage.json")
     args = ap.parse_args(argv)
     cache = Path(args.cache)
-    solvers = args.solvers.split(",")
+    solvers = [x for s in args.solvers for x in s.split(",")]
+    for s in solvers:
+        relax_options(s)  # a bad spec fails before any run
     summary = dict(n=args.n, dry=args.dry, seed=args.seed, cases={})
     for case in args.cases.split(","):
         runs = {}
@@ -178,6 +221,7 @@ def main(argv=None):
             rows[s] = dict(
                 events=int(len(r["cell"])),
                 wall_s=float(r["wall_s"]),
+                pid=int(r["pid"]) if "pid" in r else None,
                 stop_reason=str(r["stop_reason"]),
                 nonconverged=int((~r["converged"]).sum()),
                 total_grad_evals=int(r["grad_evals"].sum() + r["p_step_grad_evals"].sum()),
@@ -192,7 +236,7 @@ def main(argv=None):
         summary["cases"][case] = dict(params=CASES[case], runs=rows)
         summary["cases"][case]["factorization"] = factor_cost(args.n, case)
         print(f"[{case}] factorisation: {summary['cases'][case]['factorization']}", flush=True)
-    summary["machine"] = dict(loadavg=list(__import__("os").getloadavg()))
+    summary["machine"] = dict(loadavg=list(os.getloadavg()), pid=os.getpid())
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(summary, indent=2) + "\n")

@@ -9,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
+
 import jaxcrack as jc
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -176,3 +178,13 @@ def test_bench_lanes_and_p_search_scripts(tmp_path):
     row = load("bench_p_search").compare("fig2", 6, 4, 10, solver="plbfgs")
     assert row["same_flips"] and row["bisect"]["p_step_relaxations"] > 0
     assert row["bisect"]["p_step_relaxations"] < row["step"]["p_step_relaxations"]
+    # The prepared GPU call (scripts/bench_gpu.py) at a tiny size on the CPU: every part runs
+    # and reports, within its budget.
+    out = tmp_path / "gpu.json"
+    small = ["--n", "6", "--big-n", "6", "--ensemble-n", "6", "--seeds", "2", "--dry", "0.2"]
+    load("bench_gpu").main(small + ["--solver", "plbfgs", "--budget", "120", "--out", str(out)])
+    res = json.loads(out.read_text())
+    for part in (*res["whole_runs"].values(), res["big_run"]):
+        assert part["events"] >= 1 and part["nonconverged"] == 0 and part["bands"], part
+    assert res["ensemble"]["lanes"] == 2 and res["ensemble"]["events_total"] >= 2
+    assert res["meta"]["backend"] == jax.default_backend()
