@@ -261,11 +261,11 @@ def _auto_continue(pb, x0, opts, previous):
     uniform-operator L-BFGS of stage 1 for the rest of the ``maxiter`` budget.
 
     Stage 1 has already failed with the uniform operator, and late in a run, with a large dry
-    region, that operator is a poor one: measured on the IP-like 32x32 run (event 508, dry
-    fraction 0.26, docs/benchmarks.md "Whole runs, one core"), the uniform continuation ended
-    at max|grad| 3.5e-8 after 20000 iterations, the current-stiffness L-BFGS converged in 212
-    (1209 evaluations). The uniform continuation stays as the last resort (the shear-band
-    events of S3 converged with it)."""
+    region, that operator is a poor one: on event 508 of the IP-like 32x32 run (dry fraction
+    0.26, docs/benchmarks.md "Whole runs, one core") ``auto`` with the uniform continuation
+    as its last stage ended at max|grad| 3.5e-8 after 20000 iterations; with this stage it
+    converges after 1056 (2689 evaluations). The uniform continuation stays as the last
+    resort (the shear-band events of S3 converged with it)."""
     cap = opts.iteration_cap
     first = jnp.maximum(
         jnp.minimum(opts.auto_switch, cap - opts.auto_switch - previous.iterations), 1
