@@ -110,9 +110,10 @@ def psd_gradient_hessians(D, K, G, nu: float, b: float):
     de = jax.vmap(jax.grad(e))(v).reshape(tr.shape + (2,))
     he = jax.vmap(jax.hessian(e))(v).reshape(tr.shape + (2, 2))
     e2, e11, e12, e22 = de[..., 1], he[..., 0, 0], he[..., 0, 1], he[..., 1, 1]
-    rho = jnp.sqrt(dev2)
-    pos = rho > 0
-    rs = jnp.where(pos, rho, 1.0)
+    # sqrt only of positive values, so that derivatives through this stay finite at dev2 = 0
+    pos = dev2 > 0
+    rs = jnp.sqrt(jnp.where(pos, dev2, 1.0))
+    rho = jnp.where(pos, rs, 0.0)
     n1, n2 = jnp.where(pos, b1 / rs, 1.0), jnp.where(pos, b2 / rs, 0.0)
     # The (volume, deviator) block [[a, c], [c, d]] and its projection from the eigenvalues:
     # B+ = l1 P1 + l2 (I - P1) with the projector P1 = (B - l2 I) / (l1 - l2).
