@@ -9,6 +9,8 @@ result lies below the warm start in J~; and the same name runs a whole (short) s
 outer ``jit`` + ``vmap`` over the three cases agrees with the loop of ``relax`` calls.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -182,3 +184,27 @@ def test_newton_linear_solvers_agree():
             np.testing.assert_allclose(np.asarray(ub[k]), np.asarray(u), rtol=0, atol=1e-9)
     with pytest.raises(ValueError, match="linear_solver must be one of"):
         jc.RelaxOptions(linear_solver="cholmod")
+
+
+def test_auto_stage_3_is_current_stiffness_then_uniform_continuation():
+    """auto's stage 3 (where Newton stalled, solvers._auto_continue): from each warm start it
+    descends and converges, and it keeps to what is left of the maxiter budget after stage 1
+    (auto_switch iterations) and Newton's iterations, also when that is too little."""
+    from jaxcrack.contract import relax_info
+    from jaxcrack.relaxation import problem
+    from jaxcrack.solvers import _auto_continue
+
+    @functools.partial(jax.jit, static_argnums=0)
+    def stage3(opts, u0, phi, p, prm, newton_iterations):
+        x0 = full_to_free(LAT, u0)
+        previous = relax_info(newton_iterations, 1, 1.0, x0, opts.gtol)
+        return _auto_continue(problem(LAT, phi, p, prm), x0, opts, previous)
+
+    full = jc.RelaxOptions("auto", GTOL, MAXITER, auto_switch=1000)
+    tight = jc.RelaxOptions("auto", GTOL, 1000 + 10 + 4, auto_switch=1000)
+    for case, (u0, phi, p, prm) in enumerate(STATES):
+        x, info = stage3(full, u0, phi, p, prm, 10)
+        _check_info(info, free_to_full(LAT, x), phi, p, prm, u0)
+        assert bool(info.converged), case
+        x, info = stage3(tight, u0, phi, p, prm, 10)
+        assert int(info.iterations) <= 4 + 1, (case, int(info.iterations))
