@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
+from pathlib import Path
 
 import jax
 
@@ -27,7 +29,8 @@ import numpy as np  # noqa: E402
 import jaxcrack as jc  # noqa: E402
 from jaxcrack.mechanics import free_to_full, full_to_free, mechanical_energy  # noqa: E402
 
-CASES = {"ip": (1e4, 1e3, 1e-2), "fig2": (1e5, 2e4, 1e-3)}
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_late import CASES  # noqa: E402
 
 
 def run_to(lat, gamma, prm, solver, k):
@@ -48,10 +51,9 @@ def main(argv=None):
     ap.add_argument("--events", type=int, required=True, help="the first differing event")
     ap.add_argument("--solvers", nargs=2, default=["auto", "auto-current"])
     a = ap.parse_args(argv)
-    K, G, dg = CASES[a.case]
     lat = jc.TriangularLattice(a.n, a.n)
-    prm = jc.Params(K, G, dg)
-    gamma = jc.random_gamma(0, lat, dg)
+    prm = jc.Params(**CASES[a.case])
+    gamma = jc.random_gamma(0, lat, prm.dgamma)
     k = a.events
     out = {}
     for s in a.solvers:

@@ -187,24 +187,29 @@ def test_newton_linear_solvers_agree():
 
 
 def test_auto_stage_3_is_current_stiffness_then_uniform_continuation():
-    """auto's stage 3 (where Newton stalled, solvers._auto_continue): from each warm start it
-    descends and converges, and it keeps to what is left of the maxiter budget after stage 1
-    (auto_switch iterations) and Newton's iterations, also when that is too little."""
+    """auto's stage 3 (where Newton stalled: solvers._auto_rescue, then _auto_continue), composed
+    as in auto's tail behind a Newton stage that stalled after 10 iterations: from each warm
+    start it descends and converges, and it keeps to what is left of the maxiter budget after
+    stage 1 (auto_switch iterations) and Newton's iterations, also when that is too little."""
     from jaxcrack.contract import relax_info
     from jaxcrack.relaxation import problem
-    from jaxcrack.solvers import _auto_continue
+    from jaxcrack.solvers import _auto_continue, _auto_rescue, fallback
+
+    def stalled_newton(pb, x0, opts, previous):
+        return x0, relax_info(10, 1, 1.0, x0, opts.gtol)
+
+    tail = fallback(fallback(stalled_newton, _auto_rescue), _auto_continue)
 
     @functools.partial(jax.jit, static_argnums=0)
-    def stage3(opts, u0, phi, p, prm, newton_iterations):
-        x0 = full_to_free(LAT, u0)
-        previous = relax_info(newton_iterations, 1, 1.0, x0, opts.gtol)
-        return _auto_continue(problem(LAT, phi, p, prm), x0, opts, previous)
+    def stage3(opts, u0, phi, p, prm):
+        x, info = tail(problem(LAT, phi, p, prm), full_to_free(LAT, u0), opts)
+        return x, info._replace(iterations=info.iterations - 10, grad_evals=info.grad_evals - 1)
 
     full = jc.RelaxOptions("auto", GTOL, MAXITER, auto_switch=1000)
     tight = jc.RelaxOptions("auto", GTOL, 1000 + 10 + 4, auto_switch=1000)
     for case, (u0, phi, p, prm) in enumerate(STATES):
-        x, info = stage3(full, u0, phi, p, prm, 10)
+        x, info = stage3(full, u0, phi, p, prm)
         _check_info(info, free_to_full(LAT, x), phi, p, prm, u0)
         assert bool(info.converged), case
-        x, info = stage3(tight, u0, phi, p, prm, 10)
+        x, info = stage3(tight, u0, phi, p, prm)
         assert int(info.iterations) <= 4 + 1, (case, int(info.iterations))

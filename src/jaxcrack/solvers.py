@@ -255,32 +255,30 @@ def _auto_newton(pb, x0, opts, previous):
     return _newton_stage(pb, x0, opts, AUTO_NEWTON_ITERATIONS)
 
 
-def _auto_continue(pb, x0, opts, previous):
+def _auto_rescue(pb, x0, opts, previous):
     """Where Newton stalled: L-BFGS preconditioned by the current stiffness (rebuilt where it
-    stalls) for up to ``auto_switch`` iterations, then, if that did not converge either, the
-    uniform-operator L-BFGS of stage 1 for the rest of the ``maxiter`` budget.
+    stalls) for up to ``auto_switch`` iterations of what is left of the budget.
 
     Stage 1 has already failed with the uniform operator, and late in a run, with a large dry
     region, that operator is a poor one: on event 508 of the IP-like 32x32 run (dry fraction
     0.26, docs/benchmarks.md "Whole runs, one core") ``auto`` with the uniform continuation
-    as its last stage ended at max|grad| 3.5e-8 after 20000 iterations; with this stage it
-    converges after 1056 (2689 evaluations). The uniform continuation stays as the last
+    as its last stage ended at max|grad| 3.5e-8 after 20000 iterations; with this stage before
+    it, it converges after 1056 (2689 evaluations). The uniform continuation stays as the last
     resort (the shear-band events of S3 converged with it)."""
-    cap = opts.iteration_cap
-    first = jnp.maximum(
-        jnp.minimum(opts.auto_switch, cap - opts.auto_switch - previous.iterations), 1
+    left = opts.iteration_cap - opts.auto_switch - previous.iterations
+    return _current_descent(
+        pb, x0, opts, previous, jnp.maximum(jnp.minimum(opts.auto_switch, left), 1)
     )
-    x, info = _current_descent(pb, x0, opts, previous, first)
-
-    def more(x):
-        budget = jnp.maximum(cap - opts.auto_switch - previous.iterations - info.iterations, 1)
-        x2, info2 = _plbfgs_stage(pb, x, opts, budget)
-        return jnp.where(info2.grad_norm < info.grad_norm, x2, x), combine_info(info, info2)
-
-    return lax.cond(info.converged, lambda x: (x, info), more, x)
 
 
-_AUTO_TAIL = fallback(_auto_newton, _auto_continue)
+def _auto_continue(pb, x0, opts, previous):
+    # The rest of the budget after the descent stage and the stages before this one (previous
+    # is their combined info).
+    budget = jnp.maximum(opts.iteration_cap - opts.auto_switch - previous.iterations, 1)
+    return _plbfgs_stage(pb, x0, opts, budget)
+
+
+_AUTO_TAIL = fallback(fallback(_auto_newton, _auto_rescue), _auto_continue)
 _AUTO = fallback(_auto_descent, _AUTO_TAIL)
 
 
@@ -301,7 +299,7 @@ def auto(pb: Problem, x0, opts: RelaxOptions):
        (``opts.linear_solver``) from the descended state, up to 50 iterations;
     3. if Newton stalls, L-BFGS preconditioned by the current stiffness from Newton's state
        for up to ``opts.auto_switch`` iterations, and if that fails too the L-BFGS of stage 1
-       for the rest of the ``maxiter`` budget (:func:`_auto_continue`).
+       for the rest of the ``maxiter`` budget (:func:`_auto_rescue`, then :func:`_auto_continue`).
 
     Measured on the first S3 event at 40x40 (K = G = 1e3, docs/benchmarks.md): the minimum has
     about 150 wet shear-band cells with ``b tr U`` between 0.9 and 1, within ``1e-6`` in tr U of
