@@ -83,9 +83,15 @@ def run_one(case, spec, n, dry, seed, cache: Path):
     ro = relax_options(spec)
     opts = jc.RunOptions(stop_dry_fraction=dry, solver=ro.solver, gtol=ro.gtol, maxiter=ro.maxiter)
     runner = jc.Runner(lat, gamma, prm, options=opts, relax_options=ro)
+    # The wall time of each step (one flip, with its pressure search) is the cost that
+    # counts: a factorisation, a block solve or a host Newton direction costs time that the
+    # gradient count does not show.
+    event_wall = []
     t0 = time.perf_counter()
     while not runner.finished:
-        runner.step()
+        t = time.perf_counter()
+        if runner.step():
+            event_wall.append(time.perf_counter() - t)
     wall = time.perf_counter() - t0
     res = runner.results()[0]
     ev, ob = res.events, res.observables
@@ -99,6 +105,7 @@ def run_one(case, spec, n, dry, seed, cache: Path):
         margin=ev.margin,
         dry_fraction=ob.dry_fraction,
         wall_s=np.asarray(wall),
+        event_wall_s=np.asarray(event_wall),
         stop_reason=np.asarray(res.stop_reason),
         pid=np.asarray(os.getpid()),
         u=res.u,
@@ -112,8 +119,13 @@ def run_one(case, spec, n, dry, seed, cache: Path):
     return out
 
 
-def bands(r):
+def bands(r, grad_s=None):
+    """Per dry-fraction band: events, median and mean gradient evaluations, median iterations
+    and, given the in-loop time of one value-and-gradient evaluation ``grad_s``, the median
+    wall time per event in gradient equivalents (``median_cost_grads``: factorisations, block
+    solves and host Newton directions counted at their wall time, as issue 11's target asks)."""
     out = {}
+    wall = r.get("event_wall_s")
     for lo, hi in BANDS:
         sel = (r["dry_fraction"] > lo) & (r["dry_fraction"] <= hi)
         if lo == 0.0:
@@ -125,6 +137,8 @@ def bands(r):
                 mean_grad_evals=float(np.mean(r["grad_evals"][sel])),
                 median_iterations=float(np.median(r["iterations"][sel])),
             )
+            if grad_s and wall is not None and wall.shape == r["grad_evals"].shape:
+                out[f"{lo:g}-{hi:g}"]["median_cost_grads"] = float(np.median(wall[sel]) / grad_s)
     return out
 
 
@@ -163,8 +177,21 @@ def factor_cost(n, case, rounds=20):
         jax.block_until_ready(sol(f0, x))
         ts.append(time.perf_counter() - t)
     mv, mf, ms = map(np.median, (tv, tf, ts))
+
+    # One evaluation inside compiled code (no dispatch), as the solvers' loops run it.
+    @jax.jit
+    def chain(x):
+        return jax.lax.fori_loop(0, 100, lambda i, x: x - 1e-12 * vg(x)[1], x)
+
+    jax.block_until_ready(chain(x))
+    tl = []
+    for _ in range(5):
+        t = time.perf_counter()
+        jax.block_until_ready(chain(x))
+        tl.append((time.perf_counter() - t) / 100)
     return dict(
         value_and_grad_us=mv * 1e6,
+        value_and_grad_in_loop_us=float(np.median(tl)) * 1e6,
         factorize_us=mf * 1e6,
         solve_us=ms * 1e6,
         factorize_in_grads=mf / mv,
@@ -203,6 +230,8 @@ def main(argv=None):
                 f"nonconverged {int((~r['converged']).sum())}",
                 flush=True,
             )
+        fc = factor_cost(args.n, case)
+        grad_s = fc["value_and_grad_in_loop_us"] * 1e-6
         ref = runs[solvers[0]]
         rows = {}
         for s, r in runs.items():
@@ -230,11 +259,11 @@ def main(argv=None):
                 same_flips_as_reference=first_diff is None,
                 first_differing_event=first_diff,
                 max_margin_diff_common=margin_diff,
-                bands=bands(r),
+                bands=bands(r, grad_s),
             )
             print(f"[{case}] {s}: {json.dumps(rows[s], indent=None)}", flush=True)
         summary["cases"][case] = dict(params=CASES[case], runs=rows)
-        summary["cases"][case]["factorization"] = factor_cost(args.n, case)
+        summary["cases"][case]["factorization"] = fc
         print(f"[{case}] factorisation: {summary['cases'][case]['factorization']}", flush=True)
     summary["machine"] = dict(loadavg=list(os.getloadavg()), pid=os.getpid())
     out = Path(args.out)

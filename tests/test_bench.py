@@ -188,3 +188,14 @@ def test_bench_lanes_and_p_search_scripts(tmp_path):
         assert part["events"] >= 1 and part["nonconverged"] == 0 and part["bands"], part
     assert res["ensemble"]["lanes"] == 2 and res["ensemble"]["events_total"] >= 2
     assert res["meta"]["backend"] == jax.default_backend()
+    # The whole-run harness (scripts/bench_late.py): a spec equal to the default options names
+    # the same run, so the flips agree; every band reports its cost per event in gradient
+    # equivalents (wall time per event over the in-loop time of one gradient evaluation).
+    out = tmp_path / "late.json"
+    late = ["--n", "6", "--dry", "0.2", "--cache", str(tmp_path / "late"), "--out", str(out)]
+    load("bench_late").main(late + ["--solvers", "plbfgs", "plbfgs:descent_line_search=true"])
+    for case in json.loads(out.read_text())["cases"].values():
+        assert case["factorization"]["value_and_grad_in_loop_us"] > 0
+        for row in case["runs"].values():
+            assert row["same_flips_as_reference"] and row["events"] >= 1, row
+            assert all(b["median_cost_grads"] > 0 for b in row["bands"].values()), row

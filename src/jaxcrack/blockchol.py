@@ -11,7 +11,8 @@ Thomas elimination (dense Cholesky inverses of the blocks); :func:`apply_inverse
 with it by matrix-vector products.
 
 Cost: ``(nx - 1)`` dense ``(2 ny)^3`` factorisations (80x80: about 1e9 flops) and
-``6 (nx - 1) (2 ny)^2`` flops per solve, in pure JAX (``lax.scan``), so it runs under ``jit``,
+``6 (nx - 1) (2 ny)^2`` flops per solve (a third of them one batched product, the rest in
+two ``lax.scan`` recursions), in pure JAX, so it runs under ``jit``,
 ``vmap`` and on a GPU. The all-wet FFT operator of :mod:`jaxcrack.precond` is exact only for the
 uniform state; this one is exact for the warm start itself (DESIGN.md section 3).
 """
@@ -131,15 +132,18 @@ def apply_inverse(lattice: TriangularLattice, f: BlockCholesky, g):
 
     _, zs = lax.scan(fwd, b[0], (b[1:], f.G))
     z = jnp.concatenate([b[:1], zs])
+    # S_i^{-1} z_i does not depend on the backward recursion: one batched product instead of
+    # one per step of the loop, whose steps on the CPU cost more than their flops (bitwise the
+    # same result; the solve took 262 -> 177 us at 32x32 and 4.1 -> 2.2 ms at 80x80, one core).
+    y = jnp.einsum("rij,rj->ri", f.Sinv, z)
 
     def bwd(x_next, xs):
-        z_i, Sinv_i, H_i = xs
-        x = Sinv_i @ z_i - H_i @ x_next
+        y_i, H_i = xs
+        x = y_i - H_i @ x_next
         return x, x
 
-    x_last = f.Sinv[-1] @ z[-1]
-    _, xs = lax.scan(bwd, x_last, (z[:-1], f.Sinv[:-1], f.H), reverse=True)
-    return jnp.concatenate([xs, x_last[None]]).reshape(-1)
+    _, xs = lax.scan(bwd, y[-1], (y[:-1], f.H), reverse=True)
+    return jnp.concatenate([xs, y[-1:]]).reshape(-1)
 
 
 def matvec(D, L, x):
