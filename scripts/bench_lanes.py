@@ -10,16 +10,20 @@ loop runs for its slowest lane. So::
     utilisation <= sum_calls sum_b E_b / (B * sum_calls max_b E_b)
 
 an upper bound (the bound ignores that the passes inside a call are also in lockstep); it is
-device independent. Reported: events/s of both, their ratio, the bound, for each p_search.
+device independent. (c) ``simulate_batch(..., lanes="threads")``: each lane a single-lane
+run on one of ``--workers`` host threads (default: the CPU cores); no lane waits for another.
+Reported: events/s of each, their ratios to serial, the bound, for each p_search.
 
     python scripts/bench_lanes.py                    # 24x24, 8 seeds, 40 events, IP-like
     python scripts/bench_lanes.py --n 40 --events 50 --case s1
+    python scripts/bench_lanes.py --modes serial,threads --events 300 --solver auto-current
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -57,6 +61,17 @@ def serial(lat, gammas, prm, opts):
     return n, time.perf_counter() - t
 
 
+def threaded(lat, gammas, prm, opts, workers):
+    """``simulate_batch(..., lanes="threads")``: each lane a single-lane run on one of
+    ``workers`` host threads; no lane waits for another, so its utilisation is 1 by
+    construction (every loop iteration of a compiled step serves its own lane)."""
+    t = time.perf_counter()
+    res = jc.simulate_batch(
+        lat, gammas, prm, **opts.to_dict(), progress=False, lanes="threads", workers=workers
+    )
+    return sum(r.n_events for r in res), time.perf_counter() - t
+
+
 def _one(lat, g, prm, opts):
     r = jc.Runner(lat, g, prm, options=opts)
     while not r.finished:
@@ -72,24 +87,38 @@ def main(argv=None):
     ap.add_argument("--case", default="ip", choices=sorted(CASES))
     ap.add_argument("--solver", default="auto", choices=jc.SOLVERS)
     ap.add_argument("--out", type=Path, default=Path("docs/benchmarks/lanes.json"))
+    ap.add_argument("--modes", default="vmap,serial,threads", help="which of vmap,serial,threads")
+    ap.add_argument("--workers", type=int, default=None, help="threads (default: CPU cores)")
+    ap.add_argument("--p-search", nargs="+", default=list(jc.P_SEARCHES), choices=jc.P_SEARCHES)
     a = ap.parse_args(argv)
+    modes = a.modes.split(",")
+    workers = a.workers or os.cpu_count() or 1
     K, G, dg = CASES[a.case]
     lat = jc.TriangularLattice(a.n, a.n)
     prm = jc.Params(K, G, dg)
     gammas = jnp.stack([jc.random_gamma(s, lat, dg) for s in range(a.seeds)])
     rows = []
-    for ps in jc.P_SEARCHES:
+    for ps in a.p_search:
         opts = jc.RunOptions(max_events=a.events, p_search=ps, solver=a.solver)
         warm = opts.replace(max_events=1)
-        batched(lat, gammas, prm, warm)
         _one(lat, gammas[0], prm, warm)
-        nb, wb, util = batched(lat, gammas, prm, opts)
+        row = dict(p_search=ps)
+        # serial first: it is the reference of the other two
         ns, ws = serial(lat, gammas, prm, opts)
-        row = dict(p_search=ps, batch_events=nb, batch_wall_s=round(wb, 2),
-                   serial_events=ns, serial_wall_s=round(ws, 2),
-                   batch_events_per_s=round(nb / wb, 2), serial_events_per_s=round(ns / ws, 2),
-                   batch_over_serial=round((nb / wb) / (ns / ws), 3),
-                   utilisation_upper_bound=round(util, 3))  # fmt: skip
+        row.update(serial_events=ns, serial_wall_s=round(ws, 2),
+                   serial_events_per_s=round(ns / ws, 2))  # fmt: skip
+        if "vmap" in modes:
+            batched(lat, gammas, prm, warm)
+            nb, wb, util = batched(lat, gammas, prm, opts)
+            row.update(batch_events=nb, batch_wall_s=round(wb, 2),
+                       batch_events_per_s=round(nb / wb, 2),
+                       batch_over_serial=round((nb / wb) / (ns / ws), 3),
+                       utilisation_upper_bound=round(util, 3))  # fmt: skip
+        if "threads" in modes:
+            nt, wt = threaded(lat, gammas, prm, opts, workers)
+            row.update(threads_workers=workers, threads_events=nt, threads_wall_s=round(wt, 2),
+                       threads_events_per_s=round(nt / wt, 2),
+                       threads_over_serial=round((nt / wt) / (ns / ws), 3))  # fmt: skip
         rows.append(row)
         print(json.dumps(row), flush=True)
     meta = dict(case=a.case, solver=a.solver, n=a.n, seeds=a.seeds, events=a.events,

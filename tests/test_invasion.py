@@ -93,9 +93,18 @@ def test_batch_lanes_equal_single_runs():
     gammas = jnp.stack([jc.random_gamma(s, lat, 1e-3) for s in range(3)])
     # Different stop events per lane: each lane stops on its own.
     batch = jc.simulate_batch(lat, gammas, prm, stop_depth=0.6, max_events=25, progress=False)
-    assert len(batch) == 3
+    # Lanes on two host threads (three lanes: one thread takes a second lane when its first
+    # ends): each is the single run, bit for bit.
+    threaded = jc.simulate_batch(
+        lat, gammas, prm, stop_depth=0.6, max_events=25, progress=False, lanes="threads", workers=2
+    )
+    assert len(batch) == len(threaded) == 3
     for b in range(3):
         single = jc.simulate(lat, gammas[b], prm, stop_depth=0.6, max_events=25, progress=False)
+        assert threaded[b].stop_reason == single.stop_reason
+        for name in single.events._fields:
+            assert np.array_equal(getattr(threaded[b].events, name), getattr(single.events, name))
+        assert np.array_equal(threaded[b].u, single.u) and threaded[b].p == single.p
         assert batch[b].stop_reason == single.stop_reason
         assert batch[b].events.cell.tolist() == single.events.cell.tolist()
         assert batch[b].events.p_index.tolist() == single.events.p_index.tolist()

@@ -226,3 +226,20 @@ def test_simulate_warns_for_gamma_outside_its_range():
             pytest.raises(ValueError, match="p_max"),
         ):
             run(lat, g, prm, p_max=0.5, progress=False)
+
+
+@pytest.mark.parametrize(
+    "kw, want",
+    [
+        (dict(lanes="processes"), "lanes must be one of ('vmap', 'threads'), got 'processes'"),
+        (dict(lanes="threads", workers=0), "workers must be an integer >= 1, got 0"),
+        (dict(lanes="threads", workers=True), "workers must be an integer >= 1, got True"),
+        (dict(workers=2), "workers is for lanes='threads' only"),
+        (dict(lanes="threads", shard=True), "use lanes='vmap'"),
+    ],
+)
+def test_simulate_batch_lane_options_are_checked(kw, want):
+    lat = jc.TriangularLattice(6, 6)
+    gammas = np.stack([np.asarray(jc.random_gamma(s, lat, 1e-3)) for s in range(2)])
+    with pytest.raises(ValueError, match=re.escape(want)):
+        jc.simulate_batch(lat, gammas, jc.Params(1e4, 1e3, 1e-3), max_events=1, **kw)

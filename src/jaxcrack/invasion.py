@@ -6,13 +6,18 @@ at an event boundary, where a caller may stop, write the new events, or save a
 :class:`~jaxcrack.results.ResumePoint` and continue later bit for bit (:mod:`jaxcrack.runloop`
 builds crash-safe run directories on it). :func:`simulate_batch` vmaps the same step over lanes,
 which run in lockstep; each lane stops on its own condition and then idles. With several local
-devices the lanes are split over them (``jax.shard_map`` over a mesh axis ``"seeds"``).
+devices the lanes are split over them (``jax.shard_map`` over a mesh axis ``"seeds"``). With
+``lanes="threads"`` it runs one single-lane :class:`Runner` per lane on host threads instead,
+so that on a CPU no lane waits for another.
 """
 
 from __future__ import annotations
 
+import os
 import sys
+import threading
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import jax
@@ -46,6 +51,7 @@ __all__ = [
     "DEFAULT_P_MAX_DGAMMAS",
     "simulate",
     "simulate_batch",
+    "LANE_MODES",
     "progress_fields",
     "validate_model",
 ]
@@ -53,6 +59,8 @@ __all__ = [
 # Default p_max = p_onset + this many dgamma: past it even a rigid lattice has dried every
 # reachable cell.
 DEFAULT_P_MAX_DGAMMAS = 20.0
+# How simulate_batch runs its lanes: one vmapped step, or single-lane steps on host threads.
+LANE_MODES = ("vmap", "threads")
 # The keyword defaults of simulate and simulate_batch are RunOptions' own.
 _DEFAULTS = RunOptions()
 
@@ -218,6 +226,8 @@ class Runner:
         self.stop_override = [None] * self.B
         self.last_record = None
         self.warn_stacklevel = 2  # non-convergence warnings point at the caller of step()
+        # The lane number in messages: a runner of one lane of a threaded batch names its lane.
+        self.lane_label = 0
         if resume is None:
             n0 = self.onset_index
             states = [
@@ -310,7 +320,8 @@ class Runner:
             k = self.n_events(b)
             if not r.finite:
                 raise FloatingPointError(
-                    f"lane {b}: non-finite displacements in the relaxation at event {k} "
+                    f"lane {b + self.lane_label}: non-finite displacements in the relaxation "
+                    f"at event {k} "
                     f"(p = {float(r.p):.9g}, cell {int(r.cell)}); the run is stopped"
                 )
             if r.flipped and self.on_nonconvergence == "raise" and not _converged(r):
@@ -342,7 +353,7 @@ class Runner:
 
     def _nonconv_msg(self, b, k, r):
         return (
-            f"lane {b}: relaxation did not converge at event {k} "
+            f"lane {b + self.lane_label}: relaxation did not converge at event {k} "
             f"(p = {float(r.p):.9g}, cell {int(r.cell)}, max|grad| = "
             f"{float(r.grad_norm):.3g} > gtol = {self.relax_options.gtol:g})"
         )
@@ -447,6 +458,67 @@ def _run(lattice, gamma_b, params, options: RunOptions, *, batched, progress, **
         if bar is not None:
             bar.close()
     return runner.results()
+
+
+def _run_threads(lattice, gamma_b, params, options: RunOptions, *, progress, workers, **inputs):
+    """Each lane as its own single-lane :class:`Runner`, run to its end on one of ``workers``
+    host threads (a lane waits for no other lane: a thread that finishes its lane takes the
+    next). The compiled step releases the GIL while it runs, so up to ``workers`` lanes compute
+    at once on the CPU cores, and every lane is bit for bit the :func:`simulate` run of its
+    gamma (the same compiled program on the same inputs)."""
+    if isinstance(params, Params) and is_concrete(params):
+        warn_gamma_range(gamma_b, params.dgamma)
+    B = gamma_b.shape[0]
+    runners = []
+    for b in range(B):
+        r = Runner(lattice, gamma_b[b], params, options=options, batched=False, **inputs)
+        r.lane_label = b
+        runners.append(r)
+    show = sys.stderr.isatty() if progress is None else bool(progress)
+    bar = None
+    if show:
+        from tqdm.auto import tqdm
+
+        total = None if options.max_events is None else B * options.max_events
+        bar = tqdm(total=total, unit="event", desc=f"jaxcrack x{B}", dynamic_ncols=True)
+    # BLAS on one thread while the lanes run: the LAPACK calls of the compiled step (the
+    # block-Cholesky factorisations) and SciPy's SuperLU go to OpenBLAS, whose own threads
+    # then take the cores from the other lanes. Measured at 24x24 (8 seeds, 150 events,
+    # auto-current): 0.95x the serial loop with OpenBLAS threads, 2.17x on one.
+    from threadpoolctl import threadpool_limits
+
+    try:
+        with threadpool_limits(limits=1, user_api="blas"):
+            _run_lanes(runners, workers, bar)
+    finally:
+        if bar is not None:
+            bar.close()
+    return [r.results()[0] for r in runners]
+
+
+def _run_lanes(runners, workers, bar):
+    """Step every runner to its end, ``workers`` at a time; the first error (or an interrupt)
+    stops the other lanes at their next event boundary and is raised."""
+    lock, stop = threading.Lock(), threading.Event()
+
+    def run(r):
+        while not r.finished and not stop.is_set():
+            new = r.step()
+            if bar is not None and new:
+                with lock:
+                    bar.update(len(new))
+
+    # The first step compiles; the other lanes then find the program in the cache.
+    run_first = runners[0].step() if not runners[0].finished else []
+    if bar is not None:
+        bar.update(len(run_first))
+    with ThreadPoolExecutor(max_workers=min(workers, len(runners))) as pool:
+        futures = [pool.submit(run, r) for r in runners]
+        try:
+            for f in futures:
+                f.result()
+        finally:
+            stop.set()
 
 
 def progress_fields(r, params) -> dict:
@@ -559,19 +631,37 @@ def simulate_batch(
     initial_phi=None,
     p_start=None,
     p_search=_DEFAULTS.p_search,
+    lanes="vmap",
+    workers=None,
 ):
-    """Run ``B`` lanes (one per row of ``gammas`` ``(B, M)``) in lockstep with ``jax.vmap``.
+    """Run ``B`` lanes (one per row of ``gammas`` ``(B, M)``), all with the same ``params``
+    and options. Each lane stops on its own condition. Returns a list of ``B``
+    :class:`~jaxcrack.results.SimulationResult`.
 
-    All lanes share ``params`` and start at the earliest lane's onset. Each lane stops on its
-    own condition. Returns a list of ``B`` :class:`~jaxcrack.results.SimulationResult`, each
-    equal to the run :func:`simulate` gives for that gamma with the same ``start`` grid index.
-
-    With several local devices (GPUs, or CPU devices forced by
+    ``lanes="vmap"`` (default): one vmapped step for all lanes, which run in lockstep (every
+    loop of a step runs until its slowest lane is done). All lanes start at the earliest lane's
+    onset; each result equals the run :func:`simulate` gives for that gamma with the same
+    ``start`` grid index. With several local devices (GPUs, or CPU devices forced by
     ``XLA_FLAGS=--xla_force_host_platform_device_count=N``) the lanes are split over them with
     ``jax.shard_map`` over a one-axis mesh named ``"seeds"``; each device vmaps its block.
     ``shard=False`` keeps everything on one device; see :func:`~jaxcrack.step.seed_shards`.
+
+    ``lanes="threads"``: each lane is its own single-lane run on one of ``workers`` host
+    threads (default: one per CPU core, at most ``B``); a lane waits for no other lane, and each
+    result is bit for bit ``simulate(lattice, gammas[b], params, ...)``. On a CPU this is the
+    faster mode (docs/benchmarks.md, "Lanes on threads"); on a GPU vmapped lanes fill the
+    device and threads do not.
     """
     require_x64()
+    if lanes not in LANE_MODES:
+        raise ValueError(f"lanes must be one of {LANE_MODES}, got {lanes!r}")
+    if workers is not None:
+        if lanes != "threads":
+            raise ValueError("workers is for lanes='threads' only")
+        if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+            raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    if lanes == "threads" and shard:
+        raise ValueError("shard=True splits vmapped lanes over devices: use lanes='vmap'")
     options = RunOptions(
         stop_depth, stop_dry_fraction, max_events, p_max, solver, gtol, maxiter,
         snapshot_every, on_nonconvergence, start, p_search,
@@ -581,6 +671,17 @@ def simulate_batch(
         if isinstance(lattice, TriangularLattice)
         else gammas
     )
+    if lanes == "threads":
+        return _run_threads(
+            lattice,
+            np.asarray(g),
+            params,
+            options,
+            progress=progress,
+            workers=int(workers or os.cpu_count() or 1),
+            initial_phi=initial_phi,
+            p_start=p_start,
+        )
     return _run(
         lattice,
         np.asarray(g),
