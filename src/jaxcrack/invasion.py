@@ -13,11 +13,8 @@ so that on a CPU no lane waits for another.
 
 from __future__ import annotations
 
-import os
 import sys
-import threading
 import warnings
-from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import jax
@@ -28,6 +25,7 @@ from . import analytic
 from ._checks import is_concrete, require_x64
 from .disorder import check_gamma, warn_gamma_range
 from .initial import check_initial_phi, start_index
+from .lanes import cpu_cores, run_to_end
 from .lattice import TriangularLattice, check_run_memory
 from .options import RelaxOptions, RunOptions
 from .params import Params
@@ -428,97 +426,45 @@ def _converged(r) -> bool:
     return bool(r.converged and r.p_steps_converged)
 
 
-def _run(lattice, gamma_b, params, options: RunOptions, *, batched, progress, **inputs):
+def _run(
+    lattice, gamma_b, params, options: RunOptions, *, batched, progress, workers=None, **inputs
+):
+    """One :class:`Runner` (one lane, or the vmapped lanes) stepped to its end, or, given
+    ``workers``, one single-lane Runner per lane on that many host threads
+    (:func:`jaxcrack.lanes.run_to_end`: no lane waits for another, and each lane is bit for bit
+    the :func:`simulate` run of its gamma, the same compiled program on the same inputs)."""
     if isinstance(params, Params) and is_concrete(params):
         warn_gamma_range(gamma_b, params.dgamma)
-    runner = Runner(
-        lattice,
-        gamma_b if batched else gamma_b[0],
-        params,
-        options=options,
-        batched=batched,
-        **inputs,
-    )
-    runner.warn_stacklevel = 4  # step -> _run -> simulate -> the user's call
-    show = sys.stderr.isatty() if progress is None else bool(progress)
+    if workers is None:
+        g = gamma_b if batched else gamma_b[0]
+        runners = [Runner(lattice, g, params, options=options, batched=batched, **inputs)]
+        runners[0].warn_stacklevel = 4  # step -> _run -> simulate -> the user's call
+    else:
+        runners = [Runner(lattice, g, params, options=options, **inputs) for g in gamma_b]
+        for b, r in enumerate(runners):
+            r.lane_label = b
     bar = None
-    if show:
+    if sys.stderr.isatty() if progress is None else bool(progress):
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=options.max_events, unit="event", desc="jaxcrack", dynamic_ncols=True)
+        n = 1 if workers is None else len(runners)
+        total = None if options.max_events is None else n * options.max_events
+        desc = "jaxcrack" if n == 1 else f"jaxcrack x{n}"
+        bar = tqdm(total=total, unit="event", desc=desc, dynamic_ncols=True)
     try:
-        while not runner.finished:
-            runner.step()
-            if bar is not None:
-                rec = runner.last_record
-                r0 = _lane(rec, 0)
-                bar.update(int(np.sum(rec.flipped[:1])))
-                bar.set_postfix(progress_fields(r0, params), refresh=False)
+        if workers is not None:
+            run_to_end(runners, workers, None if bar is None else bar.update)
+        else:
+            while not runners[0].finished:
+                runners[0].step()
+                if bar is not None:
+                    rec = runners[0].last_record
+                    bar.update(int(np.sum(rec.flipped[:1])))
+                    bar.set_postfix(progress_fields(_lane(rec, 0), params), refresh=False)
     finally:
         if bar is not None:
             bar.close()
-    return runner.results()
-
-
-def _run_threads(lattice, gamma_b, params, options: RunOptions, *, progress, workers, **inputs):
-    """Each lane as its own single-lane :class:`Runner`, run to its end on one of ``workers``
-    host threads (a lane waits for no other lane: a thread that finishes its lane takes the
-    next). The compiled step releases the GIL while it runs, so up to ``workers`` lanes compute
-    at once on the CPU cores, and every lane is bit for bit the :func:`simulate` run of its
-    gamma (the same compiled program on the same inputs)."""
-    if isinstance(params, Params) and is_concrete(params):
-        warn_gamma_range(gamma_b, params.dgamma)
-    B = gamma_b.shape[0]
-    runners = []
-    for b in range(B):
-        r = Runner(lattice, gamma_b[b], params, options=options, batched=False, **inputs)
-        r.lane_label = b
-        runners.append(r)
-    show = sys.stderr.isatty() if progress is None else bool(progress)
-    bar = None
-    if show:
-        from tqdm.auto import tqdm
-
-        total = None if options.max_events is None else B * options.max_events
-        bar = tqdm(total=total, unit="event", desc=f"jaxcrack x{B}", dynamic_ncols=True)
-    # BLAS on one thread while the lanes run: the LAPACK calls of the compiled step (the
-    # block-Cholesky factorisations) and SciPy's SuperLU go to OpenBLAS, whose own threads
-    # then take the cores from the other lanes. Measured at 24x24 (8 seeds, 150 events,
-    # auto-current): 0.95x the serial loop with OpenBLAS threads, 2.17x on one.
-    from threadpoolctl import threadpool_limits
-
-    try:
-        with threadpool_limits(limits=1, user_api="blas"):
-            _run_lanes(runners, workers, bar)
-    finally:
-        if bar is not None:
-            bar.close()
-    return [r.results()[0] for r in runners]
-
-
-def _run_lanes(runners, workers, bar):
-    """Step every runner to its end, ``workers`` at a time; the first error (or an interrupt)
-    stops the other lanes at their next event boundary and is raised."""
-    lock, stop = threading.Lock(), threading.Event()
-
-    def run(r):
-        while not r.finished and not stop.is_set():
-            new = r.step()
-            if bar is not None and new:
-                with lock:
-                    bar.update(len(new))
-
-    # The first step compiles; the other lanes then find the program in the cache.
-    run_first = runners[0].step() if not runners[0].finished else []
-    if bar is not None:
-        bar.update(len(run_first))
-    with ThreadPoolExecutor(max_workers=min(workers, len(runners))) as pool:
-        futures = [pool.submit(run, r) for r in runners]
-        try:
-            for f in futures:
-                f.result()
-        finally:
-            stop.set()
+    return [res for r in runners for res in r.results()]
 
 
 def progress_fields(r, params) -> dict:
@@ -647,10 +593,10 @@ def simulate_batch(
     ``shard=False`` keeps everything on one device; see :func:`~jaxcrack.step.seed_shards`.
 
     ``lanes="threads"``: each lane is its own single-lane run on one of ``workers`` host
-    threads (default: one per CPU core, at most ``B``); a lane waits for no other lane, and each
-    result is bit for bit ``simulate(lattice, gammas[b], params, ...)``. On a CPU this is the
-    faster mode (docs/benchmarks.md, "Lanes on threads"); on a GPU vmapped lanes fill the
-    device and threads do not.
+    threads (default: one per CPU core this process may use, at most ``B``); a lane waits for
+    no other lane, and each result is bit for bit ``simulate(lattice, gammas[b], params,
+    ...)``. On a CPU this is the faster mode (docs/benchmarks.md, "Lanes on threads"); on a GPU
+    vmapped lanes fill the device and threads do not.
     """
     require_x64()
     if lanes not in LANE_MODES:
@@ -672,13 +618,14 @@ def simulate_batch(
         else gammas
     )
     if lanes == "threads":
-        return _run_threads(
+        return _run(
             lattice,
             np.asarray(g),
             params,
             options,
+            batched=False,
             progress=progress,
-            workers=int(workers or os.cpu_count() or 1),
+            workers=int(workers or cpu_cores()),
             initial_phi=initial_phi,
             p_start=p_start,
         )
