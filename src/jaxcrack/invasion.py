@@ -224,8 +224,8 @@ class Runner:
         self.stop_override = [None] * self.B
         self.last_record = None
         self.warn_stacklevel = 2  # non-convergence warnings point at the caller of step()
-        # The lane number in messages: a runner of one lane of a threaded batch names its lane.
-        self.lane_label = 0
+        # Added to lane numbers in messages, so that the runner of one threaded lane names it.
+        self.lane_offset = 0
         if resume is None:
             n0 = self.onset_index
             states = [
@@ -318,7 +318,7 @@ class Runner:
             k = self.n_events(b)
             if not r.finite:
                 raise FloatingPointError(
-                    f"lane {b + self.lane_label}: non-finite displacements in the relaxation "
+                    f"lane {b + self.lane_offset}: non-finite displacements in the relaxation "
                     f"at event {k} "
                     f"(p = {float(r.p):.9g}, cell {int(r.cell)}); the run is stopped"
                 )
@@ -351,7 +351,7 @@ class Runner:
 
     def _nonconv_msg(self, b, k, r):
         return (
-            f"lane {b + self.lane_label}: relaxation did not converge at event {k} "
+            f"lane {b + self.lane_offset}: relaxation did not converge at event {k} "
             f"(p = {float(r.p):.9g}, cell {int(r.cell)}, max|grad| = "
             f"{float(r.grad_norm):.3g} > gtol = {self.relax_options.gtol:g})"
         )
@@ -442,7 +442,7 @@ def _run(
     else:
         runners = [Runner(lattice, g, params, options=options, **inputs) for g in gamma_b]
         for b, r in enumerate(runners):
-            r.lane_label = b
+            r.lane_offset = b
     bar = None
     if sys.stderr.isatty() if progress is None else bool(progress):
         from tqdm.auto import tqdm
@@ -617,25 +617,15 @@ def simulate_batch(
         if isinstance(lattice, TriangularLattice)
         else gammas
     )
-    if lanes == "threads":
-        return _run(
-            lattice,
-            np.asarray(g),
-            params,
-            options,
-            batched=False,
-            progress=progress,
-            workers=int(workers or cpu_cores()),
-            initial_phi=initial_phi,
-            p_start=p_start,
-        )
+    threads = lanes == "threads"
     return _run(
         lattice,
         np.asarray(g),
         params,
         options,
-        batched=True,
+        batched=not threads,
         progress=progress,
+        workers=int(workers or cpu_cores()) if threads else None,
         shard=shard,
         initial_phi=initial_phi,
         p_start=p_start,
