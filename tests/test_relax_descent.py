@@ -93,3 +93,37 @@ def test_plbfgs_descends_monotonically_in_the_shear_band_regime():
     u, info = jc.relax(lat, free_to_full(lat, x0), phi, p, prm, solver="plbfgs")
     assert bool(info.converged)
     assert float(mechanical_energy(lat, u, phi, p, prm)) < E[0]
+
+
+def test_lbfgs_hands_back_after_crawl_limit_short_steps():
+    """``crawl_limit`` (the rebuild trigger of auto-current's current-stiffness descent): an
+    initial inverse Hessian 1e6 times too large makes every step about 1e-6 of its direction.
+    With the limit the L-BFGS stops after that many such steps, lower in J but not converged;
+    without it, it crawls on; with the exact inverse it converges at once, limit or not."""
+    lam = jnp.arange(1.0, 21.0)
+
+    def f(x):
+        return 0.5 * jnp.sum(lam * x**2)
+
+    x0 = jnp.ones(20)
+    vg = jax.value_and_grad(f)
+
+    def run(hinv, crawl_limit):
+        return lbfgs_minimize(
+            jax.grad(f),
+            x0,
+            1e-9,
+            500,
+            hinv=hinv,
+            value_and_grad_fn=vg,
+            armijo_ftol=FTOL,
+            crawl_limit=crawl_limit,
+        )
+
+    x, info = run(lambda q: 1e6 * q, 3)
+    assert int(info.iterations) == 3 and not bool(info.converged)
+    assert float(f(x)) < float(f(x0))
+    x, info = run(lambda q: 1e6 * q, 0)
+    assert bool(info.converged) and int(info.iterations) > 3
+    x, info = run(lambda q: q / lam, 3)
+    assert bool(info.converged) and int(info.iterations) == 1

@@ -152,6 +152,9 @@ def test_tunables_are_fields_of_the_compile_key():
     assert _relax_jit._cache_size() == n + 1
     with pytest.raises(ValueError, match="auto_switch"):
         jc.RelaxOptions(auto_switch=0)
+    for bad in (-1, 2.5, "10"):
+        with pytest.raises(ValueError, match="crawl_refresh must be an integer >= 0"):
+            jc.RelaxOptions(crawl_refresh=bad)
     with pytest.raises(ValueError, match="solver must be one of"):
         jc.RelaxOptions("bfgs")
 

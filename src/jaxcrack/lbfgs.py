@@ -21,6 +21,9 @@ __all__ = ["MEMORY", "lbfgs_minimize", "two_loop"]
 # Stored curvature pairs.
 MEMORY = 10
 
+# A step shorter than this fraction of the quasi-Newton step counts towards ``crawl_limit``.
+CRAWL_STEP = 1e-3
+
 
 class _LBFGSState(NamedTuple):
     x: jax.Array
@@ -33,6 +36,7 @@ class _LBFGSState(NamedTuple):
     it: jax.Array
     nge: jax.Array
     stalled: jax.Array
+    short: jax.Array
 
 
 def two_loop(g, S, Y, rho, count, m, hinv=None):
@@ -71,6 +75,7 @@ def lbfgs_minimize(
     hinv=None,
     value_and_grad_fn=None,
     armijo_ftol: float = 0.0,
+    crawl_limit: int = 0,
 ):
     """Minimise a function given its gradient ``grad_fn`` (pure, jit/vmap-safe).
 
@@ -93,6 +98,10 @@ def lbfgs_minimize(
         climb over a barrier where ``J`` is not convex.
       armijo_ftol: the Armijo slack relative to ``1 + |J|`` (the solvers pass
         :attr:`~jaxcrack.options.RelaxOptions.armijo_ftol`).
+      crawl_limit: static; if ``> 0``, also stop after this many consecutive accepted steps
+        shorter than :data:`CRAWL_STEP` times the quasi-Newton step, so that the caller can
+        rebuild ``hinv`` at the state reached (a preconditioner that has gone stale makes
+        every step a tiny fraction of its direction).
     Returns:
       ``(x, RelaxInfo)``.
     """
@@ -113,11 +122,13 @@ def lbfgs_minimize(
         it=jnp.array(0),
         nge=jnp.array(1),
         stalled=jnp.array(False),
+        short=jnp.array(0),
     )
 
     def cond(s):
         gn = inf_norm(s.g)
-        return (gn > gtol) & jnp.isfinite(gn) & (s.it < maxiter) & ~s.stalled
+        go = (gn > gtol) & jnp.isfinite(gn) & (s.it < maxiter) & ~s.stalled
+        return go & (s.short < crawl_limit) if crawl_limit > 0 else go
 
     def body(s):
         # With no stored pairs the two-loop recursion already returns the preconditioned
@@ -168,6 +179,7 @@ def lbfgs_minimize(
             it=s.it + 1,
             nge=s.nge + nev,
             stalled=~moved & fresh,
+            short=jnp.where(a < CRAWL_STEP, s.short + 1, 0),
         )
 
     s = lax.while_loop(cond, body, init)

@@ -97,7 +97,10 @@ class RelaxOptions:
     the ridge ``stiffness_ridge`` (1e-8; at SuperLU's 1e-10 the factorisation can lose
     definiteness) and then solves SuperLU's system by CG preconditioned with that factorisation
     (:func:`jaxcrack.blockchol.refined_solve`). Not the default yet: its CG steps cost wall time
-    (docs/benchmarks.md, "Newton direction").
+    (docs/benchmarks.md, "Newton direction"). crawl_refresh: ``"auto-current"`` rebuilds its
+    current-stiffness preconditioner at the state reached after this many consecutive L-BFGS
+    steps shorter than 1e-3 of the quasi-Newton step (``0``: only where the L-BFGS stalls, as
+    before; docs/benchmarks.md, "Refreshing the current stiffness when L-BFGS crawls").
     """
 
     solver: str = "auto"
@@ -108,6 +111,7 @@ class RelaxOptions:
     armijo_ftol: float = 1e-11
     stiffness_ridge: float = 1e-8
     linear_solver: str = "superlu"
+    crawl_refresh: int = 10
 
     def __post_init__(self):
         if self.linear_solver not in LINEAR_SOLVERS:
@@ -126,6 +130,9 @@ class RelaxOptions:
             object.__setattr__(self, "maxiter", int(self.maxiter))
         if not _is_int(self.auto_switch) or self.auto_switch < 1:
             raise ValueError(f"auto_switch must be an integer >= 1, got {self.auto_switch!r}")
+        if not _is_int(self.crawl_refresh) or self.crawl_refresh < 0:
+            raise ValueError(f"crawl_refresh must be an integer >= 0, got {self.crawl_refresh!r}")
+        object.__setattr__(self, "crawl_refresh", int(self.crawl_refresh))
         if not isinstance(self.descent_line_search, bool):
             raise ValueError(
                 f"descent_line_search must be True or False, got {self.descent_line_search!r}"

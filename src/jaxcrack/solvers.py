@@ -126,19 +126,28 @@ def current_preconditioner(pb: Problem, x, opts: RelaxOptions):
     return lambda q: blockchol.apply_inverse(pb.lattice, factor, q)
 
 
-def _current_descent(pb, x0, opts, previous, maxiter):
+def _current_descent(pb, x0, opts, previous, maxiter, crawl=0):
     """L-BFGS whose initial inverse Hessian is the exact inverse of the current stiffness
     (DESIGN.md section 3: the operator that pays is the current one), built at the warm start
     and rebuilt at the state reached whenever the L-BFGS stalls (a failed line search from a
     fresh start) before ``gtol``; it stops when a rebuilt operator makes no progress or after
-    ``maxiter`` iterations in all."""
+    ``maxiter`` iterations in all.
+
+    ``crawl > 0`` (static) also rebuilds it after ``crawl`` consecutive steps shorter than
+    :data:`~jaxcrack.lbfgs.CRAWL_STEP` of the quasi-Newton step. Late in a run, cells that
+    were outside the band of g at the warm start (zero stiffness, so only the ridge in the
+    operator) enter it during the relaxation; the operator then sends directions of size 1-50
+    along them and every line search cuts the step to 1e-8-1e-6 (80x80, Fig. 2 parameters,
+    dry fraction 0.18: 1000 iterations without converging). A round that ends so counts as
+    progress where it lowered J~ (every step is a descent step), since max|grad| need not
+    fall while crawling."""
 
     def cond(c):
-        x, it, nge, gn, progress = c
+        x, f, it, nge, gn, progress = c
         return (gn > opts.gtol) & jnp.isfinite(gn) & (it < maxiter) & progress
 
     def body(c):
-        x, it, nge, gn, _ = c
+        x, f, it, nge, gn, _ = c
         x2, info = lbfgs_minimize(
             pb.grad_fn,
             x,
@@ -147,14 +156,22 @@ def _current_descent(pb, x0, opts, previous, maxiter):
             hinv=current_preconditioner(pb, x, opts),
             value_and_grad_fn=_descent_vg(pb, opts),
             armijo_ftol=opts.armijo_ftol,
+            crawl_limit=crawl,
         )
         progress = info.grad_norm < gn
+        f2 = f
+        if crawl:
+            f2 = pb.fun(x2)
+            progress = progress | (f2 < f)
         x2 = jnp.where(progress, x2, x)
-        gn2 = jnp.minimum(info.grad_norm, gn)
-        return x2, it + info.iterations, nge + info.grad_evals, gn2, progress
+        f2 = jnp.where(progress, f2, f)
+        gn2 = jnp.where(progress, info.grad_norm, gn) if crawl else jnp.minimum(info.grad_norm, gn)
+        nge2 = nge + info.grad_evals + (1 if crawl else 0)
+        return x2, f2, it + info.iterations, nge2, gn2, progress
 
-    c = (x0, jnp.array(0), jnp.array(1), inf_norm(pb.grad_fn(x0)), jnp.array(True))
-    x, it, nge, gn, _ = lax.while_loop(cond, body, c)
+    f0 = pb.fun(x0) if crawl else jnp.zeros((), x0.dtype)
+    c = (x0, f0, jnp.array(0), jnp.array(1 + (1 if crawl else 0)), inf_norm(pb.grad_fn(x0)))
+    x, _, it, nge, gn, _ = lax.while_loop(cond, body, c + (jnp.array(True),))
     return x, relax_info(it, nge, gn, x, opts.gtol)
 
 
@@ -283,7 +300,9 @@ _AUTO = fallback(_auto_descent, _AUTO_TAIL)
 
 
 def _auto_current_descent(pb, x0, opts, previous):
-    return _current_descent(pb, x0, opts, previous, min(opts.auto_switch, opts.iteration_cap))
+    return _current_descent(
+        pb, x0, opts, previous, min(opts.auto_switch, opts.iteration_cap), opts.crawl_refresh
+    )
 
 
 _AUTO_CURRENT = fallback(_auto_current_descent, _AUTO_TAIL)
