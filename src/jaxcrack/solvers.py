@@ -288,15 +288,29 @@ def _auto_rescue(pb, x0, opts, previous):
     )
 
 
+def _rest_of_budget(opts, previous):
+    # The iterations left after the descent stage and the stages before this one (previous is
+    # their combined info).
+    return jnp.maximum(opts.iteration_cap - opts.auto_switch - previous.iterations, 1)
+
+
 def _auto_continue(pb, x0, opts, previous):
-    # The rest of the budget after the descent stage and the stages before this one (previous
-    # is their combined info).
-    budget = jnp.maximum(opts.iteration_cap - opts.auto_switch - previous.iterations, 1)
-    return _plbfgs_stage(pb, x0, opts, budget)
+    return _plbfgs_stage(pb, x0, opts, _rest_of_budget(opts, previous))
 
 
-_AUTO_TAIL = fallback(fallback(_auto_newton, _auto_rescue), _auto_continue)
-_AUTO = fallback(_auto_descent, _AUTO_TAIL)
+def _auto_current_continue(pb, x0, opts, previous):
+    """``auto-current``'s last stage: its own first stage (the current stiffness, rebuilt
+    where the L-BFGS stalls or crawls) for the rest of the budget, where ``auto`` goes on with
+    the uniform operator. Late in a run that operator is a poor one: on event 2387 of the 80x80
+    Fig. 2 run (dry fraction 0.19) the uniform continuation ended at max|grad| 1.9e-5 after
+    the whole 20000-iteration budget, and this stage converged after 2911 iterations in all."""
+    return _current_descent(
+        pb, x0, opts, previous, _rest_of_budget(opts, previous), opts.crawl_refresh
+    )
+
+
+_NEWTON_THEN_RESCUE = fallback(_auto_newton, _auto_rescue)
+_AUTO = fallback(_auto_descent, fallback(_NEWTON_THEN_RESCUE, _auto_continue))
 
 
 def _auto_current_descent(pb, x0, opts, previous):
@@ -305,7 +319,9 @@ def _auto_current_descent(pb, x0, opts, previous):
     )
 
 
-_AUTO_CURRENT = fallback(_auto_current_descent, _AUTO_TAIL)
+_AUTO_CURRENT = fallback(
+    _auto_current_descent, fallback(_NEWTON_THEN_RESCUE, _auto_current_continue)
+)
 
 
 def auto(pb: Problem, x0, opts: RelaxOptions):
@@ -337,8 +353,9 @@ def auto(pb: Problem, x0, opts: RelaxOptions):
 def auto_current(pb: Problem, x0, opts: RelaxOptions):
     """:func:`auto` with the current stiffness in its first stage: L-BFGS preconditioned by
     the exact inverse of the PSD-projected stiffness of the warm start (rebuilt where it
-    stalls, :mod:`jaxcrack.blockchol`) for up to ``opts.auto_switch`` iterations, then, if not
-    converged, the projected Newton and L-BFGS continuation of ``auto``'s stages 2 and 3."""
+    stalls or crawls, :mod:`jaxcrack.blockchol`) for up to ``opts.auto_switch`` iterations,
+    then, if not converged, ``auto``'s projected Newton and current-stiffness rescue, and last
+    the first stage again for the rest of the budget (:func:`_auto_current_continue`)."""
     if opts.iteration_cap <= opts.auto_switch:
         return _auto_current_descent(pb, x0, opts, None)
     return _AUTO_CURRENT(pb, x0, opts)
