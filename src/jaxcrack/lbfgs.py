@@ -98,8 +98,9 @@ def lbfgs_minimize(
         climb over a barrier where ``J`` is not convex.
       armijo_ftol: the Armijo slack relative to ``1 + |J|`` (the solvers pass
         :attr:`~jaxcrack.options.RelaxOptions.armijo_ftol`).
-      crawl_limit: static; if ``> 0``, also stop after this many consecutive accepted steps
-        shorter than :data:`CRAWL_STEP` times the quasi-Newton step, so that the caller can
+      crawl_limit: static; if ``> 0``, also stop after this many consecutive steps shorter
+        than :data:`CRAWL_STEP` times the quasi-Newton step (a failed search counts as a step
+        of 0), so that the caller can
         rebuild ``hinv`` at the state reached (a preconditioner that has gone stale makes
         every step a tiny fraction of its direction).
     Returns:

@@ -166,11 +166,12 @@ def _current_descent(pb, x0, opts, previous, maxiter, crawl=0):
         x2 = jnp.where(progress, x2, x)
         f2 = jnp.where(progress, f2, f)
         gn2 = jnp.where(progress, info.grad_norm, gn) if crawl else jnp.minimum(info.grad_norm, gn)
-        nge2 = nge + info.grad_evals + (1 if crawl else 0)
-        return x2, f2, it + info.iterations, nge2, gn2, progress
+        return x2, f2, it + info.iterations, nge + info.grad_evals + value_evals, gn2, progress
 
+    # With crawl, each round's progress test evaluates J~ once more (counted as an evaluation).
+    value_evals = 1 if crawl else 0
     f0 = pb.fun(x0) if crawl else jnp.zeros((), x0.dtype)
-    c = (x0, f0, jnp.array(0), jnp.array(1 + (1 if crawl else 0)), inf_norm(pb.grad_fn(x0)))
+    c = (x0, f0, jnp.array(0), jnp.array(1 + value_evals), inf_norm(pb.grad_fn(x0)))
     x, _, it, nge, gn, _ = lax.while_loop(cond, body, c + (jnp.array(True),))
     return x, relax_info(it, nge, gn, x, opts.gtol)
 
