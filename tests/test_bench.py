@@ -199,3 +199,48 @@ def test_bench_lanes_and_p_search_scripts(tmp_path):
         for row in case["runs"].values():
             assert row["same_flips_as_reference"] and row["events"] >= 1, row
             assert all(b["median_cost_grads"] > 0 for b in row["bands"].values()), row
+
+
+def test_bench_replay_repeats_the_runs_relaxations(tmp_path):
+    """scripts/bench_replay.py imposes a run's flips from one of its checkpoints: with the
+    run's own solver it repeats the run's relaxations, evaluation for evaluation, pressure
+    steps included."""
+    import importlib.util
+
+    from jaxcrack.runloop import simulate_to_dir
+
+    lat = jc.TriangularLattice(6, 6)
+    prm = jc.Params(1e4, 1e3, 1e-2)
+    run = tmp_path / "run"
+    simulate_to_dir(
+        run,
+        lat,
+        jc.random_gamma(0, lat, prm.dgamma),
+        prm,
+        solver="plbfgs",
+        max_events=6,
+        checkpoint_every=2,
+        keep_checkpoints=5,
+    )
+    spec = importlib.util.spec_from_file_location("bench_replay", ROOT / "scripts/bench_replay.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = mod.main(
+        [
+            str(run),
+            "--start",
+            "2",
+            "--stop",
+            "6",
+            "--solvers",
+            "plbfgs",
+            "--out",
+            str(tmp_path / "replay.json"),
+        ]
+    )
+    ck = mod.checkpoint_at(run, None)
+    rows = out["runs"]["plbfgs"]["rows"]
+    assert [r["grad_evals"] for r in rows] == ck["event_grad_evals"][2:6].tolist()
+    assert [r["p_step_grad_evals"] for r in rows] == ck["event_p_step_grad_evals"][2:6].tolist()
+    assert sum(ck["event_p_steps"][2:6]) > 0  # the window has pressure steps to repeat
+    assert out["runs"]["plbfgs"]["nonconverged"] == []
