@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -38,17 +39,8 @@ import jaxcrack as jc  # noqa: E402
 from jaxcrack.checkpoints import list_checkpoints, read_checkpoint  # noqa: E402
 from jaxcrack.rundir import lattice_from, params_from, read_manifest  # noqa: E402
 
-try:
-    from bench_late import relax_options
-except ImportError:  # imported from elsewhere (the tests load scripts by path)
-    import importlib.util
-
-    _spec = importlib.util.spec_from_file_location(
-        "bench_late", Path(__file__).with_name("bench_late.py")
-    )
-    _mod = importlib.util.module_from_spec(_spec)
-    _spec.loader.exec_module(_mod)
-    relax_options = _mod.relax_options
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_late import relax_options  # noqa: E402  (the spec parser of the whole-run harness)
 
 
 def checkpoint_at(run: Path, n_events: int | None) -> dict:

@@ -100,9 +100,8 @@ def lbfgs_minimize(
         :attr:`~jaxcrack.options.RelaxOptions.armijo_ftol`).
       crawl_limit: static; if ``> 0``, also stop after this many consecutive steps shorter
         than :data:`CRAWL_STEP` times the quasi-Newton step (a failed search counts as a step
-        of 0), so that the caller can
-        rebuild ``hinv`` at the state reached (a preconditioner that has gone stale makes
-        every step a tiny fraction of its direction).
+        of 0), so that the caller can rebuild ``hinv`` at the state reached (a preconditioner
+        that has gone stale makes every step a tiny fraction of its direction).
     Returns:
       ``(x, RelaxInfo)``.
     """

@@ -273,6 +273,12 @@ def _auto_newton(pb, x0, opts, previous):
     return _newton_stage(pb, x0, opts, AUTO_NEWTON_ITERATIONS)
 
 
+def _rest_of_budget(opts, previous):
+    # The iterations left after the descent stage and the stages before this one (previous is
+    # their combined info).
+    return jnp.maximum(opts.iteration_cap - opts.auto_switch - previous.iterations, 1)
+
+
 def _auto_rescue(pb, x0, opts, previous):
     """Where Newton stalled: L-BFGS preconditioned by the current stiffness (rebuilt where it
     stalls) for up to ``auto_switch`` iterations of what is left of the budget.
@@ -283,16 +289,9 @@ def _auto_rescue(pb, x0, opts, previous):
     as its last stage ended at max|grad| 3.5e-8 after 20000 iterations; with this stage before
     it, it converges after 1056 (2689 evaluations). The uniform continuation stays as the last
     resort (the shear-band events of S3 converged with it)."""
-    left = opts.iteration_cap - opts.auto_switch - previous.iterations
     return _current_descent(
-        pb, x0, opts, previous, jnp.maximum(jnp.minimum(opts.auto_switch, left), 1)
+        pb, x0, opts, previous, jnp.minimum(opts.auto_switch, _rest_of_budget(opts, previous))
     )
-
-
-def _rest_of_budget(opts, previous):
-    # The iterations left after the descent stage and the stages before this one (previous is
-    # their combined info).
-    return jnp.maximum(opts.iteration_cap - opts.auto_switch - previous.iterations, 1)
 
 
 def _auto_continue(pb, x0, opts, previous):
