@@ -138,3 +138,93 @@ def test_bad_scale_is_an_argparse_error(capsys):
         _mod("fig8_L_over_c").main(["--scale", "huge"])
     assert e.value.code == 2
     assert "invalid choice" in capsys.readouterr().err
+
+
+def _fig2_rundir(out):
+    return _mod("fig2_drying").main(
+        ["--scale", "smoke", "--store", "rundir", "--out", str(out), "--no-progress"]
+    )
+
+
+def _events(out):
+    """The events table of the one run of ``out/.runs``."""
+    (d,) = (out / ".runs").iterdir()
+    return jc.load_run(d).events
+
+
+@pytest.fixture(scope="module")
+def rundir_fig2(tmp_path_factory):
+    out = tmp_path_factory.mktemp("rundir")
+    return out, _fig2_rundir(out)
+
+
+def test_rundir_store_packs_what_the_figure_needs(rundir_fig2, smoke):
+    """--store rundir (the paper scale's): one pack per run, holding the manifest, gamma, the
+    events, the newest checkpoint and exactly the snapshots the figure picks; the figure's
+    numbers equal those of the pickle store."""
+    import tarfile
+
+    out, d = rundir_fig2
+    (pack,) = (out / "runs").glob("*.tar.xz")
+    with tarfile.open(pack) as tar:
+        names = sorted(tar.getnames())
+    snaps = [x for x in names if x.startswith("snapshots/")]
+    picked = {s["event"] for s in d["snapshots"]}
+    assert snaps == sorted(f"snapshots/snap-{k:09d}.npz" for k in picked)
+    ckpts = [x for x in names if x.startswith("checkpoints/")]
+    assert ckpts == [f"checkpoints/ckpt-{d['run']['n_events']:09d}.npz"]
+    assert {"run.json", "gamma.npy", "events.csv"} <= set(names)
+    ref = json.loads((smoke[0] / "fig2_drying.json").read_text())
+    assert d["onset"] == ref["onset"] and d["percolation"] == ref["percolation"]
+    assert d["snapshots"] == ref["snapshots"]
+    assert d["run"]["n_events"] == ref["run"]["n_events"]
+
+
+def test_rundir_store_finishes_from_the_pack_without_recomputing(
+    rundir_fig2, tmp_path, monkeypatch
+):
+    """A fresh clone has only the committed packs: the figure is made from them, and nothing
+    runs (a Runner would raise here)."""
+    import shutil
+
+    import jaxcrack.invasion
+
+    out, d = rundir_fig2
+    fresh = tmp_path / "clone"
+    shutil.copytree(out / "runs", fresh / "runs")
+
+    def no_runs(*a, **k):
+        raise AssertionError("a finished run was recomputed")
+
+    monkeypatch.setattr(jaxcrack.invasion, "Runner", no_runs)
+    again = _fig2_rundir(fresh)
+    assert again["run"]["cached"] and again["run"]["wall_s"] == d["run"]["wall_s"]
+    for key in ("onset", "percolation", "snapshots"):
+        assert again[key] == d[key]
+
+
+def test_rundir_store_continues_an_interrupted_run_from_its_pack(
+    rundir_fig2, tmp_path, monkeypatch
+):
+    """Stopped after 7 events (as SIGTERM does), packed, the run directory deleted: the next
+    call unpacks the pack and continues to the same events as the uninterrupted run."""
+    import shutil
+
+    common = _mod("common")
+    out, d = rundir_fig2
+    monkeypatch.setattr(common, "STOP_AFTER_EVENTS", 7)
+    with pytest.raises(common.Interrupted, match="after 7 events"):
+        _fig2_rundir(tmp_path)
+    (pack,) = (tmp_path / "runs").glob("*.tar.xz")
+    assert common._pack_manifest(pack)["n_events"] == 7
+    shutil.rmtree(tmp_path / ".runs")
+    monkeypatch.setattr(common, "STOP_AFTER_EVENTS", None)
+    again = _fig2_rundir(tmp_path)
+    assert not again["run"]["cached"]
+    (run,) = (tmp_path / ".runs").iterdir()
+    sessions = json.loads((run / "run.json").read_text())["sessions"]
+    assert [s["from_event"] for s in sessions] == [0, 7]
+    a, b = _events(tmp_path), _events(out)
+    for name in a._fields:
+        np.testing.assert_array_equal(np.asarray(getattr(a, name)), np.asarray(getattr(b, name)))
+    assert again["snapshots"] == d["snapshots"]

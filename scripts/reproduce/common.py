@@ -8,9 +8,21 @@ of three scales:
   Figs. 5-7, 100 seeds for Fig. 8);
 - ``smoke`` (hidden): tiny sizes for the tests.
 
-Every script writes ``<out>/<name>.png`` and ``<out>/<name>.json`` (the measured numbers). Runs
-are cached as pickles under ``<out>/.cache/`` (not committed) so that figures sharing runs
-(Fig. 3 and 4 share one panel; Figs. 5, 6 and 7 share one parameter sweep) compute them once.
+Every script writes ``<out>/<name>.png`` and ``<out>/<name>.json`` (the measured numbers); the
+default ``<out>`` is ``docs/reproduction`` and, at ``--scale paper``, ``docs/reproduction/paper``.
+Figures that share runs (Fig. 3 and 4 share one panel; Figs. 5, 6 and 7 share one parameter
+sweep) compute them once, from one of two run stores (``--store``):
+
+- ``pickle`` (default at ``small`` and ``smoke``): each finished run pickled under
+  ``<out>/.cache/`` (not committed);
+- ``rundir`` (default at ``paper``): each run is a resumable jaxcrack run directory under
+  ``<out>/.runs/<key>/`` (not committed; checkpoints every 50 events or 5 minutes), and after
+  every checkpoint it is packed into ``<out>/runs/<key>.tar.xz`` (committed): the manifest,
+  gamma, events.csv, the newest checkpoint and the snapshots the figure uses. A fresh clone
+  unpacks the pack and continues the run from its checkpoint (or, when it is finished, loads
+  it), so a run interrupted on one machine goes on on another and nothing finished is
+  recomputed. SIGTERM or SIGINT stop a run at the next event boundary with a checkpoint and a
+  pack (:class:`Interrupted`).
 
 Moments ``X_0``, ``X_1`` are the area-weighted ones of :mod:`jaxcrack.observables` (``X_0`` is the
 mean dry depth in cell edges), so ``alpha'`` is fitted on ``X_0 < 1`` with that convention.
@@ -26,7 +38,10 @@ import math
 import os
 import pickle
 import platform
+import shutil
+import signal
 import sys
+import tarfile
 import time
 import warnings
 from pathlib import Path
@@ -42,8 +57,12 @@ import numpy as np  # noqa: E402
 import jaxcrack as jc  # noqa: E402
 
 SCALES = ("small", "paper", "smoke")
+STORES = ("pickle", "rundir")
 DEFAULT_OUT = Path(__file__).resolve().parents[2] / "docs" / "reproduction"
 DPI = 110
+# The paper-scale runs use the faster current-stiffness solver (docs/benchmarks.md, issue 11);
+# the small-scale figures were made with the default "auto" and keep it (and their cache keys).
+SOLVER = {"paper": "auto-current"}
 
 
 # --------------------------------------------------------------------------------------------
@@ -63,8 +82,16 @@ def parser(description: str) -> argparse.ArgumentParser:
     ap.add_argument(
         "--out",
         type=Path,
-        default=DEFAULT_OUT,
-        help=f"output folder for the PNG and JSON files (default {DEFAULT_OUT})",
+        default=None,
+        help=f"output folder for the PNG and JSON files (default {DEFAULT_OUT}, and its "
+        "subfolder paper/ at --scale paper)",
+    )
+    ap.add_argument(
+        "--store",
+        choices=STORES,
+        default=None,
+        help="how runs are kept: pickle (a cache of finished runs; default at small) or rundir "
+        "(resumable run directories, packed into <out>/runs/ for git; default at paper)",
     )
     ap.add_argument("--no-cache", action="store_true", help="recompute runs found in the cache")
     ap.add_argument(
@@ -76,11 +103,20 @@ def parser(description: str) -> argparse.ArgumentParser:
     return ap
 
 
+def resolve(args: argparse.Namespace) -> argparse.Namespace:
+    """Fill in the scale-dependent defaults of ``--out`` and ``--store``."""
+    if args.out is None:
+        args.out = DEFAULT_OUT / "paper" if args.scale == "paper" else DEFAULT_OUT
+    args.out = Path(args.out)
+    if args.store is None:
+        args.store = "rundir" if args.scale == "paper" else "pickle"
+    return args
+
+
 def parse(description: str, argv=None) -> argparse.Namespace:
-    args = parser(description).parse_args(argv)
+    args = resolve(parser(description).parse_args(argv))
     if args.progress is None:
         args.progress = sys.stderr.isatty()
-    args.out = Path(args.out)
     args.out.mkdir(parents=True, exist_ok=True)
     return args
 
@@ -188,14 +224,24 @@ def _key(d: dict) -> str:
     return hashlib.sha1(json.dumps(_jsonable(d), sort_keys=True).encode()).hexdigest()[:16]
 
 
-def run(args, *, n, K, G, dgamma, seed=0, snapshot_every=None, **stops):
-    """One :func:`jaxcrack.simulate` run on an ``n x n`` lattice, cached under ``out/.cache``.
+def run(args, *, n, K, G, dgamma, seed=0, snapshot_every=None, keep_snapshots=None, **stops):
+    """One :func:`jaxcrack.simulate` run on an ``n x n`` lattice, kept in the run store
+    ``args.store`` (see the module docstring).
 
     Non-convergence is warned by the library; here the warnings are counted (not printed) and
     kept on the result as ``result.n_warnings``; ``result.wall_s`` is the run's wall time (0 when
-    it came from the cache, then ``result.cached`` is True).
+    it came from the pickle cache, then ``result.cached`` is True; in a run directory it is the
+    compute time of all its sessions, and ``result.cached`` says that this call computed
+    nothing). ``keep_snapshots(snaps)`` (``snaps``: ``[(event, p), ...]``) names the events
+    whose snapshots go into the committed pack of a run directory (default: none; the final
+    state is always in the pack's checkpoint).
     """
     spec = dict(n=n, K=K, G=G, dgamma=dgamma, seed=seed, snapshot_every=snapshot_every, **stops)
+    solver = SOLVER.get(args.scale)
+    if solver is not None:
+        spec["solver"] = solver
+    if getattr(args, "store", "pickle") == "rundir":
+        return _run_dir(args, spec, keep_snapshots)
     cache = args.out / ".cache" / f"run-{_key(spec)}.pkl"
     if cache.exists() and not args.no_cache:
         with cache.open("rb") as f:
@@ -214,6 +260,7 @@ def run(args, *, n, K, G, dgamma, seed=0, snapshot_every=None, **stops):
             snapshot_every=snapshot_every,
             on_nonconvergence="warn",
             progress=bool(getattr(args, "progress", False)),
+            solver=solver or "auto",
             **stops,
         )
     res.wall_s = time.time() - t
@@ -225,6 +272,195 @@ def run(args, *, n, K, G, dgamma, seed=0, snapshot_every=None, **stops):
     with tmp.open("wb") as f:
         pickle.dump(res, f)
     tmp.replace(cache)
+    return res
+
+
+# --------------------------------------------------------------------------------------------
+# The run-directory store (--store rundir): resumable runs, packed for git
+# --------------------------------------------------------------------------------------------
+
+CHECKPOINT_EVERY = 50  # events
+CHECKPOINT_SECONDS = 300.0
+# Tests set this to stop every run-directory run after so many events of the current call, as
+# a signal would (the run is checkpointed, packed, and Interrupted is raised).
+STOP_AFTER_EVENTS = None
+_STOP = {"signal": None}
+
+
+class Interrupted(RuntimeError):
+    """A run-directory run stopped by SIGTERM / SIGINT (or ``STOP_AFTER_EVENTS``) at an event
+    boundary; its checkpoint and pack are written, and the next call continues it."""
+
+
+def _manifest(d: Path) -> dict | None:
+    f = d / "run.json"
+    return json.loads(f.read_text()) if f.exists() else None
+
+
+def _pack_manifest(pack: Path) -> dict | None:
+    if not pack.exists():
+        return None
+    with tarfile.open(pack, "r:xz") as tar:
+        return json.load(tar.extractfile("run.json"))
+
+
+_SNAP_P: dict = {}  # snapshot file -> its p (snapshot files are written once)
+
+
+def _snapshot_p(f: Path) -> float:
+    key = str(f)
+    if key not in _SNAP_P:
+        with np.load(f) as z:
+            _SNAP_P[key] = float(z["p"])
+    return _SNAP_P[key]
+
+
+def pack_run(local: Path, pack: Path, keep_snapshots=None) -> Path:
+    """Write the run directory ``local`` as ``pack`` (``.tar.xz``, atomically): run.json,
+    gamma.npy, events.csv, the newest checkpoint and the snapshots of the events that
+    ``keep_snapshots([(event, p), ...])`` returns."""
+    from jaxcrack.checkpoints import list_snapshots
+
+    m = _manifest(local)
+    names = ["run.json", "gamma.npy", "events.csv"]
+    if m.get("latest_checkpoint"):
+        names.append(m["latest_checkpoint"])
+    snaps = list_snapshots(local)
+    if keep_snapshots is not None and snaps:
+        keep = set(keep_snapshots([(k, _snapshot_p(f)) for k, f in snaps]))
+        names += [f"snapshots/{f.name}" for k, f in snaps if k in keep]
+    pack.parent.mkdir(parents=True, exist_ok=True)
+    tmp = pack.with_name(pack.name + ".tmp")
+    with tarfile.open(tmp, "w:xz") as tar:
+        for name in names:
+            info = tar.gettarinfo(local / name, arcname=name)
+            info.mtime, info.uid, info.gid, info.uname, info.gname = 0, 0, 0, "", ""
+            with (local / name).open("rb") as f:
+                tar.addfile(info, f)
+    tmp.replace(pack)
+    return pack
+
+
+def restore_run(local: Path, pack: Path) -> bool:
+    """Unpack ``pack`` into ``local`` where the pack holds more events than ``local`` (or
+    ``local`` holds no run). Returns whether it did."""
+    pm = _pack_manifest(pack)
+    if pm is None:
+        return False
+    lm = _manifest(local)
+    if lm is not None and int(lm.get("n_events") or 0) >= int(pm.get("n_events") or 0):
+        return False
+    if local.exists():
+        shutil.rmtree(local)
+    local.mkdir(parents=True)
+    with tarfile.open(pack, "r:xz") as tar:
+        tar.extractall(local, filter="data")
+    (local / "checkpoints").mkdir(exist_ok=True)
+    (local / "snapshots").mkdir(exist_ok=True)
+    return True
+
+
+class _stop_signals:
+    """SIGTERM and SIGINT ask the run to stop at the next event boundary (a second one aborts
+    at once); the previous handlers come back on exit. Only in the main thread."""
+
+    def __enter__(self):
+        import threading
+
+        self.old = {}
+        if threading.current_thread() is not threading.main_thread():
+            return self
+
+        def handler(signum, frame):
+            if _STOP["signal"] is not None:
+                raise KeyboardInterrupt
+            _STOP["signal"] = signum
+            print(
+                f"signal {signum}: stopping at the next event boundary (checkpoint and pack; "
+                "again to abort without them)",
+                file=sys.stderr,
+                flush=True,
+            )
+
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            self.old[sig] = signal.signal(sig, handler)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, h in self.old.items():
+            signal.signal(sig, h)
+        return False
+
+
+def _run_dir(args, spec, keep_snapshots):
+    from jaxcrack.runloop import Callbacks, resume_dir, simulate_to_dir
+
+    key = _key(spec)
+    local = args.out / ".runs" / key
+    pack = args.out / "runs" / f"{key}.tar.xz"
+    if args.no_cache:
+        shutil.rmtree(local, ignore_errors=True)
+        pack.unlink(missing_ok=True)
+    restore_run(local, pack)
+    counted = {"events": 0}
+
+    def on_event(ev, runner):
+        counted["events"] += 1
+
+    def should_stop():
+        limit = STOP_AFTER_EVENTS
+        return _STOP["signal"] is not None or (limit is not None and counted["events"] >= limit)
+
+    def on_message(text):
+        print(f"run {key}: {text}", file=sys.stderr, flush=True)
+
+    def on_checkpoint(n, f):
+        pack_run(local, pack, keep_snapshots)
+        if not args.progress:
+            on_message(f"checkpoint and pack after {n} events ({time.strftime('%H:%M:%S')})")
+
+    cb = Callbacks(on_event=on_event, on_checkpoint=on_checkpoint, on_message=on_message)
+    m = _manifest(local)
+    cached = m is not None and m.get("status") == "finished"
+    if not cached:
+        with _stop_signals(), warnings.catch_warnings():
+            # Counted in run.json (n_nonconverged), as the pickle store counts the warnings.
+            warnings.filterwarnings("ignore", message=".*converge.*")
+            if m is not None:
+                outcome = resume_dir(local, should_stop=should_stop, callbacks=cb)
+            else:
+                lat = jc.TriangularLattice(spec["n"], spec["n"])
+                stops = {
+                    k: v
+                    for k, v in spec.items()
+                    if k not in ("n", "K", "G", "dgamma", "seed", "snapshot_every", "solver")
+                }
+                outcome = simulate_to_dir(
+                    local,
+                    lat,
+                    jc.random_gamma(spec["seed"], lat, spec["dgamma"]),
+                    jc.Params(spec["K"], spec["G"], spec["dgamma"]),
+                    gamma_source={"seed": spec["seed"]},
+                    solver=spec.get("solver", "auto"),
+                    snapshot_every=spec["snapshot_every"],
+                    on_nonconvergence="warn",
+                    checkpoint_every=CHECKPOINT_EVERY,
+                    checkpoint_seconds=CHECKPOINT_SECONDS,
+                    should_stop=should_stop,
+                    callbacks=cb,
+                    **stops,
+                )
+        if outcome.status == "interrupted":
+            n_ev = outcome.result.n_events
+            raise Interrupted(f"run {key} stopped after {n_ev} events; packed into {pack}")
+        if outcome.status != "finished":
+            raise RuntimeError(f"run {key} ({spec}) failed: {outcome.error}")
+    res = jc.load_run(local)
+    m = _manifest(local)
+    res.wall_s = float(m.get("wall_time_s") or 0.0)
+    res.n_warnings = int(m.get("n_nonconverged") or 0)
+    res.cached = cached
+    res.spec = spec
     return res
 
 

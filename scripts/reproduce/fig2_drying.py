@@ -36,8 +36,22 @@ CONFIG = {
     "smoke": dict(n=6, max_events=20, snapshot_every=1),
     # 40x40 (1500 events) did not finish in 67 min on the shared 2-core CPU, see the docs
     "small": dict(n=32, max_events=400, snapshot_every=2),
+    # 80x80: the crack reaches the bottom by event 500 ((p-1)/dgamma = 2.35) and the layer then
+    # dries in long avalanches at (p-1)/dgamma = 2.71-2.72 (a run of 2530 events reached 2.718
+    # at dry fraction 0.20 in 68 min): the cap stops it at dry fraction 0.47.
     "paper": dict(n=80, max_events=6000, snapshot_every=5),
 }
+
+
+def pick_snapshots(snaps):
+    """Per target of ``SNAP_AT``, the last snapshot at or below it (the first one when none is):
+    ``snaps`` is ``[(event, p), ...]`` in event order; returns their events."""
+    red = np.array([(p - 1) / DGAMMA for _, p in snaps])
+    out = []
+    for target in SNAP_AT:
+        ok = np.flatnonzero(red <= target + 1e-9)
+        out.append(snaps[int(ok[-1]) if ok.size else 0][0])
+    return out
 
 
 def reach_bottom(lat, order):
@@ -60,6 +74,7 @@ def main(argv=None):
         dgamma=DGAMMA,
         seed=0,
         snapshot_every=cfg["snapshot_every"],
+        keep_snapshots=pick_snapshots,
         max_events=cfg["max_events"],
         p_max=1.0 + P_END * DGAMMA,
     )
@@ -89,11 +104,12 @@ def main(argv=None):
     gs = fig.add_gridspec(2, 2, height_ratios=[1.0, 1.15])
     jplot.plot_drying_curves(res, ax=fig.add_subplot(gs[0, :]))
     snaps = res.snapshots
-    red = np.array([(s.p - 1) / DGAMMA for s in snaps])
+    by_event = {s.event: s for s in snaps}
     picked = []
-    for j, target in enumerate(SNAP_AT):
-        ok = np.flatnonzero(red <= target + 1e-9)
-        s = snaps[int(ok[-1])] if ok.size else snaps[0]
+    for j, (target, event) in enumerate(
+        zip(SNAP_AT, pick_snapshots([(s.event, s.p) for s in snaps]), strict=True)
+    ):
+        s = by_event[event]
         picked.append({"target": target, "event": s.event, "reduced_p": (s.p - 1) / DGAMMA})
         ax = fig.add_subplot(gs[1, j])
         jplot.plot_snapshot(lat, s.u, s.phi, s.p, res.params, ax=ax, colorbar=j == 1, edges=False)

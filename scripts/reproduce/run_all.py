@@ -36,19 +36,26 @@ ORDER = (
 def main(argv=None):
     ap = common.parser(__doc__.split("\n\n")[0])
     ap.add_argument("--only", nargs="+", choices=ORDER, help="run only these scripts")
-    args = ap.parse_args(argv)
-    fwd = ["--scale", args.scale, "--out", str(args.out)]
+    args = common.resolve(ap.parse_args(argv))
+    fwd = ["--scale", args.scale, "--out", str(args.out), "--store", args.store]
     if args.no_cache:
         fwd.append("--no-cache")
     if args.progress is not None:
         fwd.append("--progress" if args.progress else "--no-progress")
-    timings, failed = {}, []
+    timings, failed, interrupted = {}, [], False
     t_all = time.time()
     for name in args.only or ORDER:
         t = time.time()
         print(f"== {name} ({time.strftime('%H:%M:%S')})", flush=True)
         try:
             importlib.import_module(name).main(fwd)
+        except common.Interrupted as exc:
+            # Checkpointed and packed: the next call continues; the later scripts wait for it.
+            print(f"== {name}: {exc}", flush=True)
+            failed.append(name)
+            interrupted = True
+            timings[name] = time.time() - t
+            break
         except Exception:
             traceback.print_exc()
             failed.append(name)
@@ -63,7 +70,7 @@ def main(argv=None):
         "failed": failed,
         "machine": common.machine(),
     }
-    if not args.only:
+    if not args.only and not interrupted:
         (out / "timings.json").write_text(json.dumps(rec, indent=1) + "\n")
     print(json.dumps(rec, indent=1))
     return 1 if failed else 0
