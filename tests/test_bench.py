@@ -244,3 +244,37 @@ def test_bench_replay_repeats_the_runs_relaxations(tmp_path):
     assert [r["p_step_grad_evals"] for r in rows] == ck["event_p_step_grad_evals"][2:6].tolist()
     assert sum(ck["event_p_steps"][2:6]) > 0  # the window has pressure steps to repeat
     assert out["runs"]["plbfgs"]["nonconverged"] == []
+
+
+def test_bench_precond_reports_every_piece_and_the_two_solves_agree(tmp_path):
+    from jaxcrack.runloop import simulate_to_dir
+
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import bench_precond
+
+    lat = jc.TriangularLattice(6, 6)
+    run = tmp_path / "run"
+    simulate_to_dir(
+        run,
+        lat,
+        jc.random_gamma(0, lat, 1e-2),
+        jc.Params(1e4, 1e3, 1e-2),
+        max_events=3,
+        solver="lbfgs",
+    )
+    (ck,) = sorted((run / "checkpoints").glob("*.npz"))[-1:]
+    rec = bench_precond.main(
+        ["--checkpoint", str(ck), "--n", "6", "--K", "1e4", "--G", "1e3", "--dgamma", "1e-2"]
+    )
+    keys = (
+        "grad",
+        "hess_blocks",
+        "blockchol_factor",
+        "blockchol_solve",
+        "superlu_factor",
+        "superlu_solve",
+    )
+    assert set(rec["ms"]) == set(keys) and all(rec["ms"][k] > 0 for k in keys)
+    assert rec["in_grads"]["grad"] == 1.0
+    # The same system (ridge 1e-8 of the largest diagonal entry), two direct solvers.
+    assert rec["solve_rel_diff_blockchol_superlu"] < 1e-8

@@ -44,13 +44,28 @@ def _dense(lat, k):
 
 
 def test_inverse_is_exact_on_a_periodic_lattice():
-    for nx, ny in ((3, 3), (6, 5)):
+    # ny = 3: every column of a sub-diagonal block is one of its 7 diagonals; ny = 5, 9: they
+    # are sparse, and the periodic wrap puts three of the diagonals in the block's corners.
+    for nx, ny in ((3, 3), (6, 5), (5, 9)):
         lat, prm, x = _state(nx, ny)
         k = jax.jit(hess_blocks(lat, prm))(x)
         K = _dense(lat, k)
         g = np.random.default_rng(nx).normal(size=x.shape[0])
         y = np.asarray(_solve(lat, k, jnp.asarray(g)))
         assert np.max(np.abs(K @ y - g)) <= 1e-12 * np.max(np.abs(g)), (nx, ny)
+
+
+def test_sub_diagonal_blocks_lie_on_their_seven_diagonals():
+    lat, prm, x = _state(5, 9)
+    _, L = blockchol.assemble(lat, jax.jit(hess_blocks(lat, prm))(x))
+    cols = blockchol._coupling_columns(lat)
+    assert cols.shape == (7, 18)
+    on = np.zeros(L.shape[1:], bool)
+    on[np.arange(18)[None, :], cols] = True
+    L = np.asarray(L)
+    assert np.all(L[:, ~on] == 0)
+    # ... and every one of the 7 diagonals carries a coupling.
+    assert np.all(np.any(L[:, np.arange(18)[None, :], cols] != 0, axis=(0, 2)))
 
 
 def test_psd_projection_equals_the_hessian_where_the_energy_is_convex():

@@ -228,3 +228,42 @@ def test_rundir_store_continues_an_interrupted_run_from_its_pack(
     for name in a._fields:
         np.testing.assert_array_equal(np.asarray(getattr(a, name)), np.asarray(getattr(b, name)))
     assert again["snapshots"] == d["snapshots"]
+
+
+def test_rundir_store_runs_a_grid_on_dask_workers(tmp_path):
+    """With --workers > 1 the runs of a grid are computed first on a dask LocalCluster (Figs.
+    5-7): one pack per run, and each run equals the same run made in this process. (lbfgs,
+    whose programs the persistent compilation cache keeps, so the workers compile little.)"""
+    import argparse
+
+    common = _mod("common")
+    args = argparse.Namespace(
+        out=tmp_path, scale="smoke", store="rundir", no_cache=False, progress=False, workers=2
+    )
+    specs = [
+        dict(
+            n=6, K=1e4, G=G, dgamma=1e-2, seed=0, snapshot_every=None, max_events=6, solver="lbfgs"
+        )
+        for G in (1e2, 1e3)
+    ]
+    common._prefetch(args, specs)
+    assert len(list((tmp_path / "runs").glob("*.tar.xz"))) == 2
+    assert not (tmp_path / ".runs" / "STOP").exists()
+    for spec in specs:
+        res = common._run_dir(args, spec, None)
+        assert res.cached and res.n_events == 6
+        lat = jc.TriangularLattice(6, 6)
+        ref = jc.simulate(
+            lat,
+            jc.random_gamma(0, lat, 1e-2),
+            jc.Params(1e4, spec["G"], 1e-2),
+            max_events=6,
+            solver="lbfgs",
+        )
+        for name in ("cell", "p_index", "grad_evals"):
+            np.testing.assert_array_equal(getattr(res.events, name), getattr(ref.events, name))
+
+
+def test_workers_must_be_a_positive_integer():
+    with pytest.raises(SystemExit, match="--workers must be an integer >= 1"):
+        _mod("fig8_L_over_c").main(["--scale", "smoke", "--workers", "0"])

@@ -95,6 +95,13 @@ def parser(description: str) -> argparse.ArgumentParser:
     )
     ap.add_argument("--no-cache", action="store_true", help="recompute runs found in the cache")
     ap.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="with --store rundir, compute a figure's many runs (Figs. 5-7) on a dask "
+        "LocalCluster of this many single-threaded worker processes (default 1: in this process)",
+    )
+    ap.add_argument(
         "--progress",
         action=argparse.BooleanOptionalAction,
         default=None,
@@ -110,6 +117,8 @@ def resolve(args: argparse.Namespace) -> argparse.Namespace:
     args.out = Path(args.out)
     if args.store is None:
         args.store = "rundir" if args.scale == "paper" else "pickle"
+    if not (isinstance(args.workers, int) and args.workers >= 1):
+        raise SystemExit(f"--workers must be an integer >= 1, got {args.workers!r}")
     return args
 
 
@@ -236,12 +245,35 @@ def run(args, *, n, K, G, dgamma, seed=0, snapshot_every=None, keep_snapshots=No
     whose snapshots go into the committed pack of a run directory (default: none; the final
     state is always in the pack's checkpoint).
     """
+    spec = _spec(
+        args, n=n, K=K, G=G, dgamma=dgamma, seed=seed, snapshot_every=snapshot_every, **stops
+    )
+    if getattr(args, "store", "pickle") == "rundir":
+        return _run_dir(args, spec, keep_snapshots)
+    return _run_pickled(args, spec)
+
+
+def prefetch(args, kwargs_list) -> None:
+    """With ``--store rundir`` and ``--workers`` > 1, compute the unfinished runs of
+    ``kwargs_list`` (keywords of :func:`run`) in parallel on a dask LocalCluster, so that the
+    :func:`run` calls that follow load them; otherwise nothing (each :func:`run` computes its
+    own)."""
+    if getattr(args, "store", "pickle") == "rundir" and getattr(args, "workers", 1) > 1:
+        _prefetch(args, [_spec(args, **kw) for kw in kwargs_list])
+
+
+def _spec(args, *, n, K, G, dgamma, seed=0, snapshot_every=None, keep_snapshots=None, **stops):
     spec = dict(n=n, K=K, G=G, dgamma=dgamma, seed=seed, snapshot_every=snapshot_every, **stops)
     solver = SOLVER.get(args.scale)
     if solver is not None:
         spec["solver"] = solver
-    if getattr(args, "store", "pickle") == "rundir":
-        return _run_dir(args, spec, keep_snapshots)
+    return spec
+
+
+def _run_pickled(args, spec):
+    solver = spec.get("solver")
+    n, seed, dgamma = spec["n"], spec["seed"], spec["dgamma"]
+    stops = {k: v for k, v in spec.items() if k not in _MODEL_KEYS}
     cache = args.out / ".cache" / f"run-{_key(spec)}.pkl"
     if cache.exists() and not args.no_cache:
         with cache.open("rb") as f:
@@ -256,8 +288,8 @@ def run(args, *, n, K, G, dgamma, seed=0, snapshot_every=None, keep_snapshots=No
         res = jc.simulate(
             lat,
             gamma,
-            jc.Params(K, G, dgamma),
-            snapshot_every=snapshot_every,
+            jc.Params(spec["K"], spec["G"], dgamma),
+            snapshot_every=spec["snapshot_every"],
             on_nonconvergence="warn",
             progress=bool(getattr(args, "progress", False)),
             solver=solver or "auto",
@@ -279,6 +311,7 @@ def run(args, *, n, K, G, dgamma, seed=0, snapshot_every=None, keep_snapshots=No
 # The run-directory store (--store rundir): resumable runs, packed for git
 # --------------------------------------------------------------------------------------------
 
+_MODEL_KEYS = ("n", "K", "G", "dgamma", "seed", "snapshot_every", "solver")
 CHECKPOINT_EVERY = 50  # events
 CHECKPOINT_SECONDS = 300.0
 # Tests set this to stop every run-directory run after so many events of the current call, as
@@ -392,7 +425,12 @@ class _stop_signals:
         return False
 
 
-def _run_dir(args, spec, keep_snapshots):
+def _stop_file(out: Path) -> Path:
+    """The flag file that asks the worker processes of :func:`_prefetch` to stop."""
+    return out / ".runs" / "STOP"
+
+
+def _run_dir(args, spec, keep_snapshots, load=True):
     from jaxcrack.runloop import Callbacks, resume_dir, simulate_to_dir
 
     key = _key(spec)
@@ -403,20 +441,25 @@ def _run_dir(args, spec, keep_snapshots):
         pack.unlink(missing_ok=True)
     restore_run(local, pack)
     counted = {"events": 0}
+    stop_file = _stop_file(args.out)
 
     def on_event(ev, runner):
         counted["events"] += 1
 
     def should_stop():
         limit = STOP_AFTER_EVENTS
-        return _STOP["signal"] is not None or (limit is not None and counted["events"] >= limit)
+        return (
+            _STOP["signal"] is not None
+            or (limit is not None and counted["events"] >= limit)
+            or stop_file.exists()
+        )
 
     def on_message(text):
         print(f"run {key}: {text}", file=sys.stderr, flush=True)
 
     def on_checkpoint(n, f):
         pack_run(local, pack, keep_snapshots)
-        if not args.progress:
+        if not args.progress and not getattr(args, "quiet", False):
             on_message(f"checkpoint and pack after {n} events ({time.strftime('%H:%M:%S')})")
 
     cb = Callbacks(on_event=on_event, on_checkpoint=on_checkpoint, on_message=on_message)
@@ -430,11 +473,7 @@ def _run_dir(args, spec, keep_snapshots):
                 outcome = resume_dir(local, should_stop=should_stop, callbacks=cb)
             else:
                 lat = jc.TriangularLattice(spec["n"], spec["n"])
-                stops = {
-                    k: v
-                    for k, v in spec.items()
-                    if k not in ("n", "K", "G", "dgamma", "seed", "snapshot_every", "solver")
-                }
+                stops = {k: v for k, v in spec.items() if k not in _MODEL_KEYS}
                 outcome = simulate_to_dir(
                     local,
                     lat,
@@ -455,6 +494,8 @@ def _run_dir(args, spec, keep_snapshots):
             raise Interrupted(f"run {key} stopped after {n_ev} events; packed into {pack}")
         if outcome.status != "finished":
             raise RuntimeError(f"run {key} ({spec}) failed: {outcome.error}")
+    if not load:
+        return None
     res = jc.load_run(local)
     m = _manifest(local)
     res.wall_s = float(m.get("wall_time_s") or 0.0)
@@ -489,6 +530,94 @@ def run_summary(res) -> dict:
         "wall_s": float(getattr(res, "wall_s", 0.0)),
         "cached": bool(getattr(res, "cached", False)),
     }
+
+
+def _prefetch_task(out: str, scale: str, spec: dict) -> str:
+    """One run of :func:`_prefetch`, in a dask worker: ``"finished"`` or ``"interrupted"``."""
+    args = argparse.Namespace(
+        out=Path(out), scale=scale, store="rundir", no_cache=False, progress=False, quiet=True
+    )
+    try:
+        _run_dir(args, spec, None, load=False)
+    except Interrupted:
+        return "interrupted"
+    return "finished"
+
+
+def _prefetch(args, specs):
+    """Bring every unfinished run of ``specs`` to its end on a LocalCluster of ``args.workers``
+    single-threaded processes (:func:`jaxcrack.sweep.worker_env`). SIGTERM / SIGINT here stop
+    every worker's run at its next event boundary, with a checkpoint and a pack (a flag file
+    that the workers poll), and raise :class:`Interrupted` once they all have."""
+    import logging
+
+    from distributed import Client, LocalCluster, wait
+
+    from jaxcrack.sweep import worker_env
+
+    todo = []
+    for spec in specs:
+        key = _key(spec)
+        local, pack = args.out / ".runs" / key, args.out / "runs" / f"{key}.tar.xz"
+        if args.no_cache:
+            shutil.rmtree(local, ignore_errors=True)
+            pack.unlink(missing_ok=True)
+        restore_run(local, pack)
+        m = _manifest(local)
+        if (m is None or m.get("status") != "finished") and spec not in todo:
+            todo.append(spec)
+    if not todo:
+        return
+    stop = _stop_file(args.out)
+    stop.parent.mkdir(parents=True, exist_ok=True)
+    stop.unlink(missing_ok=True)
+    env = worker_env()
+    here = str(Path(__file__).resolve().parent)
+    env["PYTHONPATH"] = os.pathsep.join(x for x in (here, os.environ.get("PYTHONPATH")) if x)
+    print(f"{len(todo)} run(s) on {min(args.workers, len(todo))} dask worker(s)", flush=True)
+    states = []
+    with _stop_signals():
+        cluster = LocalCluster(
+            n_workers=min(args.workers, len(todo)),
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            silence_logs=logging.ERROR,
+            env=env,
+        )
+        try:
+            with Client(cluster) as client:
+                futs = [
+                    client.submit(_prefetch_task, str(args.out), args.scale, sp, pure=False)
+                    for sp in todo
+                ]
+                ticker = None
+                if args.progress:
+                    from tqdm.auto import tqdm
+
+                    ticker = tqdm(total=len(futs), desc="runs", unit="run", dynamic_ncols=True)
+                pending = set(futs)
+                while pending:
+                    if _STOP["signal"] is not None and not stop.exists():
+                        stop.touch()
+                    try:
+                        done, pending = wait(pending, timeout=2.0, return_when="FIRST_COMPLETED")
+                    except TimeoutError:  # nothing finished in 2 s: look at the signals again
+                        continue
+                    for f in done:
+                        states.append(f.result())  # a run that failed raises here
+                        if ticker is not None:
+                            ticker.update(1)
+                if ticker is not None:
+                    ticker.close()
+        finally:
+            cluster.close()
+            stop.unlink(missing_ok=True)
+    if "interrupted" in states:
+        raise Interrupted(
+            f"{states.count('interrupted')} of {len(todo)} run(s) stopped; packed into "
+            f"{args.out / 'runs'}"
+        )
 
 
 # --------------------------------------------------------------------------------------------

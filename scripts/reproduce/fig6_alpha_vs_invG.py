@@ -65,12 +65,11 @@ def stop_fraction(n):
     return min(X0_STOP / (2 * (n - 1) * CELL_AREA), 1.0)
 
 
-def runs_at(args, cfg, K, G, dg):
-    """The ``seeds`` runs of one grid point (from the cache when present)."""
+def run_kwargs(cfg, K, G, dg):
+    """The :func:`common.run` keywords of the ``seeds`` runs of one grid point."""
     n = cfg["n"]
     return [
-        common.run(
-            args,
+        dict(
             n=n,
             K=K,
             G=G,
@@ -82,6 +81,11 @@ def runs_at(args, cfg, K, G, dg):
         )
         for s in range(cfg["seeds"])
     ]
+
+
+def runs_at(args, cfg, K, G, dg):
+    """The ``seeds`` runs of one grid point (from the cache when present)."""
+    return [common.run(args, **kw) for kw in run_kwargs(cfg, K, G, dg)]
 
 
 def onset_rows(runs, K, G, dg):
@@ -113,6 +117,8 @@ def sweep(args):
     """Run (or load) the whole grid; returns ``(cfg, rows, onset, runs_by_point)``."""
     cfg = CONFIG[args.scale]
     rows, onset, by_point = [], [], {}
+    # With --workers > 1 every run of the grid is computed first, in parallel.
+    common.prefetch(args, [kw for pt in points(cfg) for kw in run_kwargs(cfg, *pt)])
     for K, G, dg in common.bar(points(cfg), args, desc="sweep"):
         runs = runs_at(args, cfg, K, G, dg)
         by_point[(K, G, dg)] = runs

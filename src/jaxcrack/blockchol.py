@@ -10,11 +10,13 @@ adds a ridge for the zero-stiffness directions of expanded dry cells, and factor
 Thomas elimination (dense Cholesky inverses of the blocks); :func:`apply_inverse` solves
 with it by matrix-vector products.
 
-Cost: ``(nx - 1)`` dense ``(2 ny)^3`` factorisations (80x80: about 1e9 flops) and
-``6 (nx - 1) (2 ny)^2`` flops per solve (a third of them one batched product, the rest in
-two ``lax.scan`` recursions), in pure JAX, so it runs under ``jit``,
-``vmap`` and on a GPU. The all-wet FFT operator of :mod:`jaxcrack.precond` is exact only for the
-uniform state; this one is exact for the warm start itself (DESIGN.md section 3).
+Cost: ``(nx - 1)`` dense ``(2 ny)^3`` Cholesky inverses (80x80: about 8e8 flops; the
+sub-diagonal blocks are sparse, 7 diagonals of the periodic dof order, so the Schur updates
+``L S^{-1} L^T`` cost ``O(7 (2 ny)^2)`` each) and ``6 (nx - 1) (2 ny)^2`` flops per solve (a
+third of them one batched product, the rest in two ``lax.scan`` recursions), in pure JAX, so it
+runs under ``jit``, ``vmap`` and on a GPU. The all-wet FFT operator of :mod:`jaxcrack.precond`
+is exact only for the uniform state; this one is exact for the warm start itself (DESIGN.md
+section 3).
 """
 
 from __future__ import annotations
@@ -46,7 +48,9 @@ class BlockCholesky(NamedTuple):
     a solve is matrix-vector products only (a factorisation is used for many solves): ``Sinv
     (R, w, w)`` the inverses of the Schur complements ``S_i``, ``G (R - 1, w, w)`` the forward
     multipliers ``L_{i-1} S_{i-1}^{-1}`` (stored for row ``i``), ``H (R - 1, w, w)`` the
-    backward ones ``S_i^{-1} L_i^T``, for ``R = nx - 1`` free rows of ``w = 2 ny`` dofs."""
+    backward ones ``S_i^{-1} L_i^T = G_{i+1}^T``, for ``R = nx - 1`` free rows of ``w = 2 ny``
+    dofs. (``H`` is stored, not taken as ``G^T`` in the solve: the matrix-vector products of
+    the backward recursion are faster than vector-matrix ones.)"""
 
     Sinv: jax.Array
     G: jax.Array
@@ -78,6 +82,23 @@ def _scatter_index(lattice: TriangularLattice) -> np.ndarray:
     return idx.reshape(-1).astype(np.int64)
 
 
+@functools.lru_cache(maxsize=32)
+def _coupling_columns(lattice: TriangularLattice) -> np.ndarray:
+    """``(k, w)``: the column ``(p + o_j) mod w`` of diagonal ``j`` at row ``p`` of every
+    sub-diagonal block, for the ``k`` offsets ``o_j`` at which an element couples a dof of row
+    ``i + 1`` with one of row ``i`` (7 on this lattice: the periodic wrap in y included)."""
+    w = 2 * lattice.ny
+    nf = lattice.num_free_vertices
+    cells = lattice.cells
+    dof = np.stack([2 * cells, 2 * cells + 1], axis=-1).reshape(-1, 6)
+    free = np.repeat(cells < nf, 2, axis=1)
+    row, col = dof // w, dof % w
+    lower = (row[:, :, None] == row[:, None, :] + 1) & free[:, :, None] & free[:, None, :]
+    off = np.broadcast_to((col[:, None, :] - col[:, :, None]) % w, lower.shape)[lower]
+    offsets = np.unique(off)
+    return (np.arange(w)[None, :] + offsets[:, None]) % w
+
+
 def assemble(lattice: TriangularLattice, k_elem):
     """``(D (R, w, w), L (R - 1, w, w))``: the diagonal and sub-diagonal blocks of the
     assembled free-dof operator from element blocks ``k_elem (M, 6, 6)``."""
@@ -92,32 +113,35 @@ def assemble(lattice: TriangularLattice, k_elem):
 
 def factorize(lattice: TriangularLattice, k_elem, ridge) -> BlockCholesky:
     """Factor ``K + ridge * max_diag * I`` (``K`` assembled from ``k_elem (M, 6, 6)``, PSD)."""
-    return factorize_blocks(*assemble(lattice, k_elem), ridge)
+    return factorize_blocks(lattice, *assemble(lattice, k_elem), ridge)
 
 
-def factorize_blocks(D, L, ridge) -> BlockCholesky:
+def factorize_blocks(lattice: TriangularLattice, D, L, ridge) -> BlockCholesky:
     """:func:`factorize` from the assembled blocks ``(D, L)`` of :func:`assemble`."""
     w = D.shape[-1]
     eye = jnp.eye(w, dtype=D.dtype)
     dmax = jnp.max(jnp.diagonal(D, axis1=-2, axis2=-1))
     D = D + (ridge * jnp.maximum(dmax, 1e-300)) * eye
+    cols = _coupling_columns(lattice)
+    # The sub-diagonal blocks by their diagonals, Ld[i, j, p] = L[i][p, cols[j, p]]: the Schur
+    # update is then gathers and sums, not two dense (w, w) products (80x80: 181 -> 108 ms).
+    Ld = L[:, np.arange(w)[None, :], cols]
 
     def inverse(S):
         c = jnp.linalg.cholesky(0.5 * (S + S.T))
         return cho_solve((c, True), eye)
 
     def step(Sinv_prev, xs):
-        D_i, L_prev = xs
-        # S_i = D_i - L_{i-1} S_{i-1}^{-1} L_{i-1}^T
-        G = L_prev @ Sinv_prev
-        Sinv = inverse(D_i - G @ L_prev.T)
+        D_i, Ld_prev = xs
+        # G = L_{i-1} S_{i-1}^{-1};  S_i = D_i - G L_{i-1}^T
+        G = jnp.einsum("jp,jpm->pm", Ld_prev, Sinv_prev[cols])
+        Sinv = inverse(D_i - jnp.einsum("ajq,jq->aq", G[:, cols], Ld_prev))
         return Sinv, (Sinv, G)
 
     Sinv0 = inverse(D[0])
-    _, (Sinv_rest, G) = lax.scan(step, Sinv0, (D[1:], L))
+    _, (Sinv_rest, G) = lax.scan(step, Sinv0, (D[1:], Ld))
     Sinv = jnp.concatenate([Sinv0[None], Sinv_rest])
-    H = Sinv[:-1] @ jnp.swapaxes(L, -1, -2)
-    return BlockCholesky(Sinv, G, H)
+    return BlockCholesky(Sinv, G, jnp.swapaxes(G, -1, -2))
 
 
 def apply_inverse(lattice: TriangularLattice, f: BlockCholesky, g):
@@ -167,7 +191,7 @@ def refined_solve(lattice: TriangularLattice, k_elem, g, ridge, factor_ridge, ma
     preconditioned operator has its spectrum in ``[ridge/factor_ridge, 1]`` roughly, so a few
     dozen steps reach the rounding level. Stops at ``|r| <= 1e-13 |g|`` or ``maxiter`` steps."""
     D, L = assemble(lattice, k_elem)
-    f = factorize_blocks(D, L, factor_ridge)
+    f = factorize_blocks(lattice, D, L, factor_ridge)
     shift = ridge * jnp.maximum(jnp.mean(jnp.diagonal(D, axis1=-2, axis2=-1)), 1e-300)
 
     def A(x):
