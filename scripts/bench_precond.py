@@ -32,6 +32,7 @@ from jaxcrack.solvers import hess_blocks  # noqa: E402
 
 
 def median_s(fn, *args, reps):
+    """Median wall seconds of ``fn(*args)`` (JAX or host), after one call that compiles."""
     jax.block_until_ready(fn(*args))
     ts = []
     for _ in range(reps):
@@ -82,19 +83,11 @@ def main(argv=None):
     n = x.size
     A = sp.csc_matrix((np.asarray(k).reshape(-1, 36)[keep], (rows[keep], cols[keep])), (n, n))
     A = A + sp.identity(n, format="csc") * (args.ridge * A.diagonal().max())
-    ts = []
-    for _ in range(5):
-        t0 = time.perf_counter()
-        lu = spla.splu(A)
-        ts.append(time.perf_counter() - t0)
-    t["superlu_factor"] = float(np.median(ts))
+    lu = spla.splu(A)
     gn = np.asarray(g)
-    ts = []
-    for _ in range(30):
-        t0 = time.perf_counter()
-        y = lu.solve(gn)
-        ts.append(time.perf_counter() - t0)
-    t["superlu_solve"] = float(np.median(ts))
+    t["superlu_factor"] = median_s(spla.splu, A, reps=5)
+    t["superlu_solve"] = median_s(lu.solve, gn, reps=30)
+    y = lu.solve(gn)
     d = np.asarray(solve(f, g))
     rec = {
         "lattice": [args.n, args.n],

@@ -267,3 +267,15 @@ def test_rundir_store_runs_a_grid_on_dask_workers(tmp_path):
 def test_workers_must_be_a_positive_integer():
     with pytest.raises(SystemExit, match="--workers must be an integer >= 1"):
         _mod("fig8_L_over_c").main(["--scale", "smoke", "--workers", "0"])
+
+
+def test_no_cache_recomputes_a_shared_run_once_per_process(tmp_path, monkeypatch):
+    """run_all passes --no-cache to every script; a run that two figures share is recomputed
+    once, not once per figure."""
+    common = _mod("common")
+    monkeypatch.setattr(common, "_FRESH", set())
+    argv = ["--scale", "smoke", "--store", "rundir", "--out", str(tmp_path), "--no-cache"]
+    fig2 = _mod("fig2_drying")
+    first, second = fig2.main(argv), fig2.main(argv)
+    assert not first["run"]["cached"] and second["run"]["cached"]
+    assert first["run"]["n_events"] == second["run"]["n_events"]

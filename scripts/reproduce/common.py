@@ -275,7 +275,8 @@ def _run_pickled(args, spec):
     n, seed, dgamma = spec["n"], spec["seed"], spec["dgamma"]
     stops = {k: v for k, v in spec.items() if k not in _MODEL_KEYS}
     cache = args.out / ".cache" / f"run-{_key(spec)}.pkl"
-    if cache.exists() and not args.no_cache:
+    _drop_cached(args, _key(spec), cache)
+    if cache.exists():
         with cache.open("rb") as f:
             res = pickle.load(f)
         res.cached = True
@@ -318,6 +319,21 @@ CHECKPOINT_SECONDS = 300.0
 # a signal would (the run is checkpointed, packed, and Interrupted is raised).
 STOP_AFTER_EVENTS = None
 _STOP = {"signal": None}
+# Keys of the runs that --no-cache has already recomputed in this process: figures that share a
+# run (run_all passes --no-cache to every script) compute it once, as without --no-cache.
+_FRESH: set = set()
+
+
+def _drop_cached(args, key: str, *paths: Path) -> None:
+    """With --no-cache, delete the stored run ``paths`` of ``key`` once per process."""
+    if not args.no_cache or key in _FRESH:
+        return
+    _FRESH.add(key)
+    for path in paths:
+        if path.is_dir():
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            path.unlink(missing_ok=True)
 
 
 class Interrupted(RuntimeError):
@@ -387,7 +403,10 @@ def restore_run(local: Path, pack: Path) -> bool:
         shutil.rmtree(local)
     local.mkdir(parents=True)
     with tarfile.open(pack, "r:xz") as tar:
-        tar.extractall(local, filter="data")
+        try:
+            tar.extractall(local, filter="data")
+        except TypeError:  # Python < 3.11.4 has no filter; the packs hold plain files only
+            tar.extractall(local)
     (local / "checkpoints").mkdir(exist_ok=True)
     (local / "snapshots").mkdir(exist_ok=True)
     return True
@@ -422,6 +441,7 @@ class _stop_signals:
     def __exit__(self, *exc):
         for sig, h in self.old.items():
             signal.signal(sig, h)
+        _STOP["signal"] = None  # the signal has stopped this call, not the next one
         return False
 
 
@@ -436,9 +456,7 @@ def _run_dir(args, spec, keep_snapshots, load=True):
     key = _key(spec)
     local = args.out / ".runs" / key
     pack = args.out / "runs" / f"{key}.tar.xz"
-    if args.no_cache:
-        shutil.rmtree(local, ignore_errors=True)
-        pack.unlink(missing_ok=True)
+    _drop_cached(args, key, local, pack)
     restore_run(local, pack)
     counted = {"events": 0}
     stop_file = _stop_file(args.out)
@@ -559,9 +577,7 @@ def _prefetch(args, specs):
     for spec in specs:
         key = _key(spec)
         local, pack = args.out / ".runs" / key, args.out / "runs" / f"{key}.tar.xz"
-        if args.no_cache:
-            shutil.rmtree(local, ignore_errors=True)
-            pack.unlink(missing_ok=True)
+        _drop_cached(args, key, local, pack)
         restore_run(local, pack)
         m = _manifest(local)
         if (m is None or m.get("status") != "finished") and spec not in todo:
