@@ -246,7 +246,7 @@ def test_rundir_store_runs_a_grid_on_dask_workers(tmp_path):
         )
         for G in (1e2, 1e3)
     ]
-    common._prefetch(args, specs)
+    common._prefetch(args, [(spec, None) for spec in specs])
     assert len(list((tmp_path / "runs").glob("*.tar.xz"))) == 2
     assert not (tmp_path / ".runs" / "STOP").exists()
     for spec in specs:
@@ -260,7 +260,8 @@ def test_rundir_store_runs_a_grid_on_dask_workers(tmp_path):
             max_events=6,
             solver="lbfgs",
         )
-        for name in ("cell", "p_index", "grad_evals"):
+        # Flips, not evaluation counts: the workers run XLA on one thread, this process may not.
+        for name in ("cell", "p_index", "converged"):
             np.testing.assert_array_equal(getattr(res.events, name), getattr(ref.events, name))
 
 
@@ -274,8 +275,24 @@ def test_no_cache_recomputes_a_shared_run_once_per_process(tmp_path, monkeypatch
     once, not once per figure."""
     common = _mod("common")
     monkeypatch.setattr(common, "_FRESH", set())
-    argv = ["--scale", "smoke", "--store", "rundir", "--out", str(tmp_path), "--no-cache"]
+    argv = ["--scale", "smoke", "--store", "rundir", "--out", str(tmp_path)]
     fig2 = _mod("fig2_drying")
-    first, second = fig2.main(argv), fig2.main(argv)
+    assert not fig2.main(argv)["run"]["cached"]
+    assert fig2.main(argv)["run"]["cached"]  # stored: without --no-cache it is loaded
+    first, second = fig2.main(argv + ["--no-cache"]), fig2.main(argv + ["--no-cache"])
     assert not first["run"]["cached"] and second["run"]["cached"]
     assert first["run"]["n_events"] == second["run"]["n_events"]
+
+
+def test_the_stop_flag_file_stops_worker_runs_only(tmp_path):
+    """The flag file that stops prefetch workers keeps a queued run from starting; a stale one
+    (its process killed) does not stop the runs of a later call in the main process."""
+    common = _mod("common")
+    stop = tmp_path / ".runs" / "STOP"
+    stop.parent.mkdir(parents=True)
+    stop.touch()
+    spec = dict(n=6, K=1e4, G=1e3, dgamma=1e-2, seed=0, snapshot_every=None, max_events=3)
+    assert common._prefetch_task(str(tmp_path), "smoke", spec) == "interrupted"
+    assert not (tmp_path / "runs").exists()
+    d = _fig2_rundir(tmp_path)
+    assert d["run"]["n_events"] > 0 and d["run"]["stop_reason"] != "interrupted"

@@ -259,7 +259,7 @@ def prefetch(args, kwargs_list) -> None:
     :func:`run` calls that follow load them; otherwise nothing (each :func:`run` computes its
     own)."""
     if getattr(args, "store", "pickle") == "rundir" and getattr(args, "workers", 1) > 1:
-        _prefetch(args, [_spec(args, **kw) for kw in kwargs_list])
+        _prefetch(args, [(_spec(args, **kw), kw.get("keep_snapshots")) for kw in kwargs_list])
 
 
 def _spec(args, *, n, K, G, dgamma, seed=0, snapshot_every=None, keep_snapshots=None, **stops):
@@ -326,9 +326,9 @@ _FRESH: set = set()
 
 def _drop_cached(args, key: str, *paths: Path) -> None:
     """With --no-cache, delete the stored run ``paths`` of ``key`` once per process."""
-    if not args.no_cache or key in _FRESH:
+    if not args.no_cache or (str(args.out), key) in _FRESH:
         return
-    _FRESH.add(key)
+    _FRESH.add((str(args.out), key))
     for path in paths:
         if path.is_dir():
             shutil.rmtree(path, ignore_errors=True)
@@ -438,10 +438,14 @@ class _stop_signals:
             self.old[sig] = signal.signal(sig, handler)
         return self
 
-    def __exit__(self, *exc):
+    def __exit__(self, exc_type, exc, tb):
         for sig, h in self.old.items():
             signal.signal(sig, h)
-        _STOP["signal"] = None  # the signal has stopped this call, not the next one
+        signum, _STOP["signal"] = _STOP["signal"], None  # it stops this call, not the next one
+        if signum is not None and exc_type is None:
+            # The run ended in the same step (or every prefetched run finished): the caller
+            # still asked to stop, so the scripts after this one must not start.
+            raise Interrupted(f"signal {signum}: stopped after the run that was going")
         return False
 
 
@@ -458,8 +462,10 @@ def _run_dir(args, spec, keep_snapshots, load=True):
     pack = args.out / "runs" / f"{key}.tar.xz"
     _drop_cached(args, key, local, pack)
     restore_run(local, pack)
-    counted = {"events": 0}
-    stop_file = _stop_file(args.out)
+    counted = {"events": 0, "snapshots_left_out": 0}
+    # Only prefetch workers poll the flag file: a stale one (its process was killed) must not
+    # stop the runs of a later call in the main process.
+    stop_file = _stop_file(args.out) if getattr(args, "worker", False) else None
 
     def on_event(ev, runner):
         counted["events"] += 1
@@ -469,10 +475,15 @@ def _run_dir(args, spec, keep_snapshots, load=True):
         return (
             _STOP["signal"] is not None
             or (limit is not None and counted["events"] >= limit)
-            or stop_file.exists()
+            or (stop_file is not None and stop_file.exists())
         )
 
     def on_message(text):
+        if text.startswith("snapshot after event") and "left out" in text:
+            # A pack keeps only the snapshots its figure draws: the others are missing on
+            # purpose after a restore (counted, reported once).
+            counted["snapshots_left_out"] += 1
+            return
         print(f"run {key}: {text}", file=sys.stderr, flush=True)
 
     def on_checkpoint(n, f):
@@ -489,6 +500,11 @@ def _run_dir(args, spec, keep_snapshots, load=True):
             warnings.filterwarnings("ignore", message=".*converge.*")
             if m is not None:
                 outcome = resume_dir(local, should_stop=should_stop, callbacks=cb)
+                if counted["snapshots_left_out"]:
+                    on_message(
+                        f"resumed without {counted['snapshots_left_out']} snapshot(s) that "
+                        "the pack does not keep"
+                    )
             else:
                 lat = jc.TriangularLattice(spec["n"], spec["n"])
                 stops = {k: v for k, v in spec.items() if k not in _MODEL_KEYS}
@@ -550,31 +566,47 @@ def run_summary(res) -> dict:
     }
 
 
-def _prefetch_task(out: str, scale: str, spec: dict) -> str:
+def _prefetch_task(out: str, scale: str, spec: dict, keep_snapshots=None) -> str:
     """One run of :func:`_prefetch`, in a dask worker: ``"finished"`` or ``"interrupted"``."""
+    if _stop_file(Path(out)).exists():  # asked to stop before this run started
+        return "interrupted"
     args = argparse.Namespace(
         out=Path(out), scale=scale, store="rundir", no_cache=False, progress=False, quiet=True
     )
+    args.worker = True
     try:
-        _run_dir(args, spec, None, load=False)
+        _run_dir(args, spec, keep_snapshots, load=False)
     except Interrupted:
         return "interrupted"
     return "finished"
 
 
+def _ignore_sigint() -> bool:
+    """In a worker process: Ctrl-C reaches the whole process group, and the main process
+    stops the workers' runs through the flag file instead (at an event boundary)."""
+    try:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    except ValueError:  # not the main thread of the worker
+        return False
+    return True
+
+
 def _prefetch(args, specs):
-    """Bring every unfinished run of ``specs`` to its end on a LocalCluster of ``args.workers``
-    single-threaded processes (:func:`jaxcrack.sweep.worker_env`). SIGTERM / SIGINT here stop
-    every worker's run at its next event boundary, with a checkpoint and a pack (a flag file
-    that the workers poll), and raise :class:`Interrupted` once they all have."""
+    """Bring every unfinished run of ``specs`` (``[(spec, keep_snapshots), ...]``) to its end on
+    a LocalCluster of ``args.workers`` single-threaded processes
+    (:func:`jaxcrack.sweep.worker_env`). SIGTERM / SIGINT sent to this process stop every
+    worker's run at its next event boundary, with a checkpoint and a pack (a flag file that the
+    workers poll; runs not started yet do not start), and raise :class:`Interrupted` once they
+    all have. A run that fails stops the others the same way, and its error is raised then."""
+    import asyncio
     import logging
 
     from distributed import Client, LocalCluster, wait
 
     from jaxcrack.sweep import worker_env
 
-    todo = []
-    for spec in specs:
+    todo, keeps = [], []
+    for spec, keep in specs:
         key = _key(spec)
         local, pack = args.out / ".runs" / key, args.out / "runs" / f"{key}.tar.xz"
         _drop_cached(args, key, local, pack)
@@ -582,6 +614,7 @@ def _prefetch(args, specs):
         m = _manifest(local)
         if (m is None or m.get("status") != "finished") and spec not in todo:
             todo.append(spec)
+            keeps.append(keep)
     if not todo:
         return
     stop = _stop_file(args.out)
@@ -589,9 +622,10 @@ def _prefetch(args, specs):
     stop.unlink(missing_ok=True)
     env = worker_env()
     here = str(Path(__file__).resolve().parent)
+    # The workers import this module by name (spawned processes also copy sys.path).
     env["PYTHONPATH"] = os.pathsep.join(x for x in (here, os.environ.get("PYTHONPATH")) if x)
     print(f"{len(todo)} run(s) on {min(args.workers, len(todo))} dask worker(s)", flush=True)
-    states = []
+    states, errors = [], []
     with _stop_signals():
         cluster = LocalCluster(
             n_workers=min(args.workers, len(todo)),
@@ -603,9 +637,10 @@ def _prefetch(args, specs):
         )
         try:
             with Client(cluster) as client:
+                client.run(_ignore_sigint)
                 futs = [
-                    client.submit(_prefetch_task, str(args.out), args.scale, sp, pure=False)
-                    for sp in todo
+                    client.submit(_prefetch_task, str(args.out), args.scale, sp, kp, pure=False)
+                    for sp, kp in zip(todo, keeps, strict=True)
                 ]
                 ticker = None
                 if args.progress:
@@ -618,10 +653,14 @@ def _prefetch(args, specs):
                         stop.touch()
                     try:
                         done, pending = wait(pending, timeout=2.0, return_when="FIRST_COMPLETED")
-                    except TimeoutError:  # nothing finished in 2 s: look at the signals again
-                        continue
+                    except (TimeoutError, asyncio.TimeoutError):  # distinct before Python 3.11
+                        continue  # nothing finished in 2 s: look at the signals again
                     for f in done:
-                        states.append(f.result())  # a run that failed raises here
+                        try:
+                            states.append(f.result())
+                        except Exception as exc:  # the others stop at an event boundary
+                            errors.append(exc)
+                            stop.touch()
                         if ticker is not None:
                             ticker.update(1)
                 if ticker is not None:
@@ -629,6 +668,8 @@ def _prefetch(args, specs):
         finally:
             cluster.close()
             stop.unlink(missing_ok=True)
+    if errors:
+        raise RuntimeError(f"{len(errors)} of {len(todo)} prefetched run(s) failed") from errors[0]
     if "interrupted" in states:
         raise Interrupted(
             f"{states.count('interrupted')} of {len(todo)} run(s) stopped; packed into "

@@ -38,6 +38,7 @@ def main(argv=None):
     ap.add_argument("--only", nargs="+", choices=ORDER, help="run only these scripts")
     args = common.resolve(ap.parse_args(argv))
     fwd = ["--scale", args.scale, "--out", str(args.out), "--store", args.store]
+    fwd += ["--workers", str(args.workers)]
     if args.no_cache:
         fwd.append("--no-cache")
     if args.progress is not None:
