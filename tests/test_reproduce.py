@@ -296,3 +296,13 @@ def test_the_stop_flag_file_stops_worker_runs_only(tmp_path):
     assert not (tmp_path / "runs").exists()
     d = _fig2_rundir(tmp_path)
     assert d["run"]["n_events"] > 0 and d["run"]["stop_reason"] != "interrupted"
+
+
+def test_paper_status_tables_the_packs(rundir_fig2, capsys):
+    out, d = rundir_fig2
+    assert _mod("paper_status").main(["--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    (pack,) = (out / "runs").glob("*.tar.xz")
+    (row,) = [line for line in text.splitlines() if line.startswith(f"| {pack.name[:16]} ")]
+    assert "| 6x6 |" in row and "| finished |" in row and f"| {d['run']['n_events']} |" in row
+    assert "1 runs" in text
