@@ -56,6 +56,42 @@ def test_snapshot_hand_made_phi(tmp_path):
     assert paths[1].read_bytes()[:4] == b"%PDF"
 
 
+def test_drawn_displacement_smooths_only_vertices_without_a_wet_cell():
+    lat = jaxcrack.TriangularLattice(8, 8)
+    params = jaxcrack.Params(**PARAMS)
+    p = 1.0078
+    u = np.array(jaxcrack.analytic.uniaxial_displacement(lat, p, params.K, params.G))
+    phi = np.zeros(lat.num_cells)
+    phi[lat.strip <= 1] = 1.0  # two top strips dry: rows 0 and 1 are held by no wet cell
+    phi[np.flatnonzero(lat.top_cells)[3]] = 0.0  # ...but one wet island, held by dry cells only
+    floating = np.arange(lat.num_vertices) // lat.ny <= 1
+    drift = u.copy()
+    drift[floating] += 40.0 * np.random.default_rng(0).normal(size=(2 * lat.ny, 2))
+    d = plot.drawn_displacement(lat, drift, phi)
+    np.testing.assert_array_equal(d[~floating], u[~floating])
+    # harmonic: each floating vertex is the mean of its lattice neighbours
+    c = lat.cells
+    nbrs = [set() for _ in range(lat.num_vertices)]
+    for tri in c:
+        for a in tri:
+            nbrs[a].update(int(b) for b in tri if b != a)
+    for v in np.flatnonzero(floating):
+        np.testing.assert_allclose(d[v], d[sorted(nbrs[v])].mean(axis=0), atol=1e-12)
+    assert np.abs(d[floating]).max() <= np.abs(u[~floating]).max() + 1e-12
+    # the drawn polygons of the wet cells are unchanged; the gray scale is the computed strain
+    fig = plot.plot_snapshot(lat, drift, phi, p, params)
+    polys = fig.axes[0].collections[0].get_paths()
+    ref = plot.cell_polygons(lat, u, 5.0)
+    held = np.flatnonzero(lat.strip >= 2)
+    for m in held[[0, -1]]:
+        np.testing.assert_allclose(polys[m].vertices[:3], ref[m], atol=1e-12)
+    np.testing.assert_allclose(
+        fig.axes[0].collections[0].get_array(), plot.volumetric_strain_np(lat, drift)
+    )
+    with pytest.raises(ValueError, match="floating must be 'smoothed' or 'computed'"):
+        plot.plot_snapshot(lat, u, phi, p, params, floating="none")
+
+
 def test_cell_polygons_unwrap_seam_and_orientation():
     lat = jaxcrack.TriangularLattice(6, 6)
     polys = plot.cell_polygons(lat)

@@ -33,6 +33,7 @@ import numpy as np
 
 __all__ = [
     "cell_polygons",
+    "drawn_displacement",
     "volumetric_strain_np",
     "plot_snapshot",
     "plot_drying_curves",
@@ -124,6 +125,66 @@ def cell_polygons(lattice, u=None, scale: float = 1.0) -> np.ndarray:
     return ref[..., ::-1].copy()
 
 
+def drawn_displacement(lattice, u, phi) -> np.ndarray:
+    """Displacements to draw, ``(N, 2)``: ``u`` where the energy fixes it, smoothed elsewhere.
+
+    A relaxed dry cell is expanded (``tr U >= 0``), where ``f_e = 0``, so it has no stiffness.
+    The energy fixes the displacement only of the vertices of the wet cells that hang together
+    through shared edges with the fixed bottom row. A vertex in dry cells only, or in a wet
+    cluster that meets the rest through dry cells or single vertices (it can move rigidly at no
+    cost), has one of many equal-energy displacements, and the solvers let it drift by several
+    cell sizes at 80x80. Magnified for a snapshot, that draws the dry region far outside the
+    layer. Those vertices are drawn at the harmonic extension of the others (each one at the
+    mean of its lattice neighbours; the fixed row has ``u = 0``). The vertices of the attached
+    wet cells keep their computed ``u``, so those cells are drawn exactly.
+
+    Args:
+      lattice: :class:`~jaxcrack.TriangularLattice`.
+      u: ``(N, 2)`` computed displacements (scaled units).
+      phi: ``(M,)`` dry mask (1/True dry).
+    """
+    import scipy.sparse as sp
+    import scipy.sparse.csgraph as csgraph
+    import scipy.sparse.linalg as spla
+
+    u = np.asarray(u, dtype=np.float64)
+    if u.shape != (lattice.num_vertices, 2):
+        raise ValueError(f"u must have shape (N, 2) = ({lattice.num_vertices}, 2), got {u.shape}")
+    phi = np.asarray(phi)
+    if phi.shape != (lattice.num_cells,):
+        raise ValueError(f"phi must have shape (M,) = ({lattice.num_cells},), got {phi.shape}")
+    fixed = lattice.fixed_vertices
+    u = np.where(fixed[:, None], 0.0, u)
+    c = lattice.cells
+    m = lattice.num_cells
+    wet = phi <= 0.5
+    nbr = lattice.neighbors
+    a, k = np.nonzero((nbr >= 0) & wet[:, None])
+    b = nbr[a, k]
+    keep = wet[b]
+    graph = sp.coo_matrix((np.ones(int(keep.sum())), (a[keep], b[keep])), shape=(m, m))
+    _, label = csgraph.connected_components(graph, directed=False)
+    anchored = np.unique(label[wet & fixed[c].any(axis=1)])
+    attached = wet & np.isin(label, anchored)
+    given = fixed.copy()
+    given[c[attached].ravel()] = True
+    free = np.flatnonzero(~given)
+    if free.size == 0:
+        return u
+    n = lattice.num_vertices
+    e = sp.coo_matrix(
+        (np.ones(c.size), (c.ravel(), np.roll(c, -1, axis=1).ravel())), shape=(n, n)
+    ).tocsr()
+    adj = ((e + e.T) > 0).astype(np.float64)
+    lap = (sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj).tocsr()
+    known = np.flatnonzero(given)
+    # Every vertex is connected through the lattice to the fixed row, so the block is
+    # nonsingular.
+    rhs = -(lap[free][:, known] @ u[known])
+    u[free] = np.asarray(spla.spsolve(lap[free][:, free].tocsc(), rhs)).reshape(free.size, 2)
+    return u
+
+
 def plot_snapshot(
     lattice,
     u,
@@ -137,10 +198,14 @@ def plot_snapshot(
     colorbar: bool = True,
     edges: bool | None = None,
     label: str | None = None,
+    floating: str = "smoothed",
 ):
     """Snapshot of the deformed lattice in the style of the paper's Figs. 3 and 4.
 
-    Vertices are drawn at ``positions + scale * u``. Each cell is filled with its volumetric
+    Vertices are drawn at ``positions + scale * u``. With ``floating="smoothed"`` (default) the
+    vertices whose displacement the energy leaves free (not held by wet cells attached to the
+    fixed bottom) are drawn at the harmonic extension of the others (:func:`drawn_displacement`);
+    ``"computed"`` draws the solver's ``u`` everywhere. Each cell is filled with its volumetric
     strain ``tr U`` on a gray scale over ``[U_i - dU, U_i + dU]`` (black = most compressed,
     values outside are clipped), where ``U_i`` is the isotropic strain of eq. (Ui) at ``p`` and
     ``dU = 1/(6 sqrt(10 K))`` as in the caption of Fig. 3. Dry cells are outlined in bold;
@@ -158,6 +223,8 @@ def plot_snapshot(
       colorbar: add a labelled colorbar.
       edges: draw thin cell edges; default when the lattice has at most 6400 cells.
       label: corner text; default ``(p-1)/dgamma`` formatted with two decimals.
+      floating: ``"smoothed"`` or ``"computed"``, how to draw the vertices that the energy
+        leaves free. The gray scale always shows the computed ``tr U``.
 
     Returns:
       The matplotlib figure drawn into.
@@ -167,6 +234,9 @@ def plot_snapshot(
 
     from . import analytic
 
+    if floating not in ("smoothed", "computed"):
+        raise ValueError(f"floating must be 'smoothed' or 'computed', got {floating!r}")
+    smooth = floating == "smoothed"
     phi = np.asarray(phi)
     if phi.shape != (lattice.num_cells,):
         raise ValueError(f"phi must have shape (M,) = ({lattice.num_cells},), got {phi.shape}")
@@ -178,7 +248,7 @@ def plot_snapshot(
         dU = 1.0 / (6.0 * math.sqrt(10.0 * K))
     Ui = float(analytic.U_i(p, K, nu))
     tr = volumetric_strain_np(lattice, u)
-    polys = cell_polygons(lattice, u, scale)
+    polys = cell_polygons(lattice, drawn_displacement(lattice, u, phi) if smooth else u, scale)
 
     if ax is None:
         aspect = (lattice.H + 1.0) / (lattice.ny + 0.5)
@@ -426,7 +496,8 @@ def _common_limits(result, scale):
     lo = np.full(2, np.inf)
     hi = np.full(2, -np.inf)
     for s in result.snapshots:
-        pts = cell_polygons(result.lattice, s.u, scale).reshape(-1, 2)
+        u = drawn_displacement(result.lattice, s.u, s.phi)
+        pts = cell_polygons(result.lattice, u, scale).reshape(-1, 2)
         lo, hi = np.minimum(lo, pts.min(axis=0)), np.maximum(hi, pts.max(axis=0))
     return lo - 0.3, hi + 0.3
 
