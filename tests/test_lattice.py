@@ -92,3 +92,27 @@ def test_bad_sizes(bad):
         TriangularLattice(bad, 4)
     with pytest.raises(ValueError, match="ny"):
         TriangularLattice(4, bad)
+
+
+def test_volumetric_strain_has_one_constraint_per_strip():
+    """The map u -> tr U (P1 displacements to per-cell strains) is square but has rank
+    M - (nx - 1): in every strip the up cells' tr U sum to the down cells'. So at G = 0 the
+    paper's ideal state (wet cells at U_i, dry cells expanded) exists only while each strip's dry
+    cells include both orientations (docs/reproduction.md, disagreement 4)."""
+    from jaxcrack.plot import volumetric_strain_np
+
+    lat = TriangularLattice(7, 6)
+    free = np.flatnonzero(~lat.fixed_vertices)
+    cols = []
+    for v in free:
+        for a in range(2):
+            u = np.zeros((lat.num_vertices, 2))
+            u[v, a] = 1.0
+            cols.append(volumetric_strain_np(lat, u))
+    D = np.stack(cols, axis=1)
+    assert D.shape == (lat.num_cells, lat.num_cells)
+    assert np.linalg.matrix_rank(D) == lat.num_cells - (lat.nx - 1)
+    tr = D @ np.random.default_rng(0).normal(size=D.shape[1])
+    for k in range(lat.nx - 1):
+        s = lat.strip == k
+        np.testing.assert_allclose(tr[s & lat.is_up].sum(), tr[s & ~lat.is_up].sum(), atol=1e-12)

@@ -97,6 +97,7 @@ def test_fig3_G0_is_invasion_percolation(smoke):
     for row in d["g0_check"]:
         assert row["events"] > 0
         assert row["identical"] and row["identical_prefix"] == row["events"]
+        assert row["avalanche_sets_equal"] == row["avalanches"] > 0
         assert row["all_drying"]
 
 

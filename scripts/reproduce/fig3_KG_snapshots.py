@@ -86,6 +86,11 @@ def g0_check(args, n, n_events):
         cells = np.asarray(res.events.cell)
         same = cells == ip[: cells.size]
         prefix = int(np.argmin(same)) if not same.all() else int(cells.size)
+        # The order within an avalanche can differ where the set it dries does not: compare the
+        # dry sets where p steps on (the last, capped avalanche counts too).
+        p_index = np.asarray(res.events.p_index)
+        ends = np.append(np.flatnonzero(np.diff(p_index) != 0) + 1, cells.size)
+        sets_equal = sum(set(cells[:e].tolist()) == set(ip[:e].tolist()) for e in ends)
         out.append(
             {
                 "K": K,
@@ -93,6 +98,8 @@ def g0_check(args, n, n_events):
                 "events": int(cells.size),
                 "identical_prefix": prefix,
                 "identical": bool(same.all()),
+                "avalanches": int(ends.size),
+                "avalanche_sets_equal": int(sets_equal),
                 "all_drying": bool(np.all(np.asarray(res.events.dry) == 1)),
                 "nonconverged_fraction": common.nonconverged_fraction(res),
             }

@@ -78,7 +78,13 @@ def main(argv=None):
                 print(
                     f"- G = 0, K = {r['K']:.0e}, {r['lattice'][0]}x{r['lattice'][1]}: "
                     f"{r['identical_prefix']}/{r['events']} flips identical to plain IP, "
-                    f"all drying: {r['all_drying']}"
+                    + (
+                        f"dry set equal to IP's at the end of {r['avalanche_sets_equal']}/"
+                        f"{r['avalanches']} avalanches, "
+                        if "avalanches" in r
+                        else ""
+                    )
+                    + f"all drying: {r['all_drying']}"
                 )
         print()
 
