@@ -231,6 +231,20 @@ def test_rundir_store_continues_an_interrupted_run_from_its_pack(
     assert again["snapshots"] == d["snapshots"]
 
 
+def test_script_main_ends_a_stopped_run_with_status_130(capsys):
+    common = _mod("common")
+
+    def stopped():
+        raise common.Interrupted("run abc stopped after 7 events; packed into x.tar.xz")
+
+    with pytest.raises(SystemExit) as exc:
+        common.script_main(stopped)
+    assert exc.value.code == 130
+    err = capsys.readouterr().err
+    assert "after 7 events" in err and "run the same command again" in err
+    assert "Traceback" not in err
+
+
 def test_rundir_store_runs_a_grid_on_dask_workers(tmp_path):
     """With --workers > 1 the runs of a grid are computed first on a dask LocalCluster (Figs.
     5-7): one pack per run, and each run equals the same run made in this process. (lbfgs,

@@ -273,7 +273,7 @@ def _spec(args, *, n, K, G, dgamma, seed=0, snapshot_every=None, keep_snapshots=
 def _run_pickled(args, spec):
     solver = spec.get("solver")
     n, seed, dgamma = spec["n"], spec["seed"], spec["dgamma"]
-    stops = {k: v for k, v in spec.items() if k not in _MODEL_KEYS}
+    stops = _stops(spec)
     cache = args.out / ".cache" / f"run-{_key(spec)}.pkl"
     _drop_cached(args, _key(spec), cache)
     if cache.exists():
@@ -341,9 +341,28 @@ class Interrupted(RuntimeError):
     boundary; its checkpoint and pack are written, and the next call continues it."""
 
 
+def script_main(main) -> None:
+    """Run a figure script's ``main()`` as a command: a stop by SIGTERM / Ctrl-C (the runs are
+    checkpointed and packed) ends it with a one-line message and exit status 130, not a
+    traceback."""
+    try:
+        main()
+    except Interrupted as exc:
+        print(f"{exc}; run the same command again to continue", file=sys.stderr)
+        sys.exit(130)
+
+
 def _manifest(d: Path) -> dict | None:
-    f = d / "run.json"
-    return json.loads(f.read_text()) if f.exists() else None
+    """The run directory's manifest, or None where there is none yet (a half-unpacked or bad
+    one raises jaxcrack's RunDirError)."""
+    from jaxcrack.rundir import MANIFEST, read_manifest
+
+    return read_manifest(d) if (d / MANIFEST).exists() else None
+
+
+def _stops(spec) -> dict:
+    """The stop and run options of a spec: what is passed on to simulate as keywords."""
+    return {k: v for k, v in spec.items() if k not in _MODEL_KEYS}
 
 
 def _pack_manifest(pack: Path) -> dict | None:
@@ -507,7 +526,7 @@ def _run_dir(args, spec, keep_snapshots, load=True):
                     )
             else:
                 lat = jc.TriangularLattice(spec["n"], spec["n"])
-                stops = {k: v for k, v in spec.items() if k not in _MODEL_KEYS}
+                stops = _stops(spec)
                 outcome = simulate_to_dir(
                     local,
                     lat,

@@ -57,19 +57,24 @@ class BlockCholesky(NamedTuple):
     H: jax.Array
 
 
+def _element_dofs(lattice: TriangularLattice):
+    """``(row, col, free)``, each ``(M, 6)``: the block row (vertex row) and the column within
+    the block of each element dof ``(2 v, 2 v + 1)`` of the cells' vertices, and whether the
+    vertex is free. Both the scatter and the coupling pattern are read from these."""
+    w = 2 * lattice.ny
+    cells = lattice.cells  # (M, 3)
+    dof = np.stack([2 * cells, 2 * cells + 1], axis=-1).reshape(-1, 6)  # global dof ids
+    free = np.repeat(cells < lattice.num_free_vertices, 2, axis=1)
+    return dof // w, dof % w, free
+
+
 @functools.lru_cache(maxsize=32)
 def _scatter_index(lattice: TriangularLattice) -> np.ndarray:
     """``(M * 36,)`` flat targets of every element entry in the buffer ``[D (R, w, w),
     L (R - 1, w, w)]``; entries of fixed dofs and the upper off-diagonal copies point one past
     the end (dropped)."""
-    ny, R = lattice.ny, lattice.nx - 1
-    w = 2 * ny
-    nf = lattice.num_free_vertices
-    cells = lattice.cells  # (M, 3)
-    dof = np.stack([2 * cells, 2 * cells + 1], axis=-1).reshape(-1, 6)  # global dof ids
-    free = np.repeat(cells < nf, 2, axis=1)
-    row = dof // w  # vertex row of each dof (free rows only matter)
-    col = dof % w
+    R, w = lattice.nx - 1, 2 * lattice.ny
+    row, col, free = _element_dofs(lattice)
     rp, rq = row[:, :, None], row[:, None, :]
     cp, cq = col[:, :, None], col[:, None, :]
     size_d = R * w * w
@@ -88,11 +93,7 @@ def _coupling_columns(lattice: TriangularLattice) -> np.ndarray:
     sub-diagonal block, for the ``k`` offsets ``o_j`` at which an element couples a dof of row
     ``i + 1`` with one of row ``i`` (7 on this lattice: the periodic wrap in y included)."""
     w = 2 * lattice.ny
-    nf = lattice.num_free_vertices
-    cells = lattice.cells
-    dof = np.stack([2 * cells, 2 * cells + 1], axis=-1).reshape(-1, 6)
-    free = np.repeat(cells < nf, 2, axis=1)
-    row, col = dof // w, dof % w
+    row, col, free = _element_dofs(lattice)
     lower = (row[:, :, None] == row[:, None, :] + 1) & free[:, :, None] & free[:, None, :]
     off = np.broadcast_to((col[:, None, :] - col[:, :, None]) % w, lower.shape)[lower]
     offsets = np.unique(off)
