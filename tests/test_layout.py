@@ -29,6 +29,7 @@ LAYERS = [
         "checkpoints",
         "rundir",
         "runloop",
+        "drawing",
         "plot",
         "observation",
         "teacher_forcing",

@@ -1,0 +1,114 @@
+"""The geometry of a drawn snapshot, in NumPy: per-cell strains, the triangles in plot
+coordinates, and the displacements to draw where the energy leaves them free.
+
+Behind :mod:`jaxcrack.plot` (which re-exports these three functions). Plot coordinates: the
+horizontal axis is ``y`` (periodic direction), the vertical axis is the depth ``x`` pointing down.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["volumetric_strain_np", "cell_polygons", "drawn_displacement"]
+
+
+def volumetric_strain_np(lattice, u) -> np.ndarray:
+    """``tr U_m`` per cell in NumPy, ``(M,)``, from vertex displacements ``u`` ``(N, 2)``.
+
+    Same as :func:`jaxcrack.volumetric_strain` (bottom-row displacements taken as 0), without
+    dispatching to JAX.
+    """
+    u = np.asarray(u, dtype=np.float64)
+    if u.shape != (lattice.num_vertices, 2):
+        raise ValueError(f"u must have shape (N, 2) = ({lattice.num_vertices}, 2), got {u.shape}")
+    u = np.where(lattice.fixed_vertices[:, None], 0.0, u)
+    uc = u[lattice.cells]  # (M, 3, 2)
+    B = lattice.shape_gradients  # (M, 3, 2)
+    return np.einsum("mai,mai->m", uc, B)
+
+
+def cell_polygons(lattice, u=None, scale: float = 1.0) -> np.ndarray:
+    """Triangles of the (deformed) lattice in plot coordinates, ``(M, 3, 2)``.
+
+    Column 0 is ``y`` (horizontal), column 1 the depth ``x`` (plotted downward). Cells across the
+    periodic seam are unwrapped: their vertices with ``y < ny/2`` are shifted by ``+ny`` so that
+    each triangle is drawn whole, sticking out past ``y = ny`` instead of spanning the picture.
+
+    Args:
+      lattice: :class:`~jaxcrack.TriangularLattice`.
+      u: ``(N, 2)`` displacements ``(u_x, u_y)`` or ``None`` for the reference lattice.
+      scale: magnification of the displacements (the paper uses 5).
+    """
+    ref = lattice.positions[lattice.cells].copy()  # (M, 3, 2) as (x, y)
+    y = ref[..., 1]
+    seam = (y.max(axis=1) - y.min(axis=1)) > lattice.ny / 2
+    y[seam] = np.where(y[seam] < lattice.ny / 2, y[seam] + lattice.ny, y[seam])
+    if u is not None:
+        u = np.asarray(u, dtype=np.float64)
+        if u.shape != (lattice.num_vertices, 2):
+            raise ValueError(
+                f"u must have shape (N, 2) = ({lattice.num_vertices}, 2), got {u.shape}"
+            )
+        u = np.where(lattice.fixed_vertices[:, None], 0.0, u)
+        ref = ref + float(scale) * u[lattice.cells]
+    return ref[..., ::-1].copy()
+
+
+def drawn_displacement(lattice, u, phi) -> np.ndarray:
+    """Displacements to draw, ``(N, 2)``: ``u`` where the energy fixes it, smoothed elsewhere.
+
+    A relaxed dry cell is expanded (``tr U >= 0``), where ``f_e = 0``, so it has no stiffness.
+    The energy fixes the displacement only of the vertices of the wet cells that hang together
+    through shared edges with the fixed bottom row. A vertex in dry cells only, or in a wet
+    cluster that meets the rest through dry cells or single vertices (it can move rigidly at no
+    cost), has one of many equal-energy displacements, and the solvers let it drift by several
+    cell sizes at 80x80. Magnified for a snapshot, that draws the dry region far outside the
+    layer. Those vertices are drawn at the harmonic extension of the others (each one at the
+    mean of its lattice neighbours; the fixed row has ``u = 0``). The vertices of the attached
+    wet cells keep their computed ``u``, so those cells are drawn exactly.
+
+    Args:
+      lattice: :class:`~jaxcrack.TriangularLattice`.
+      u: ``(N, 2)`` computed displacements (scaled units).
+      phi: ``(M,)`` dry mask (1/True dry).
+    """
+    import scipy.sparse as sp
+    import scipy.sparse.csgraph as csgraph
+    import scipy.sparse.linalg as spla
+
+    u = np.asarray(u, dtype=np.float64)
+    if u.shape != (lattice.num_vertices, 2):
+        raise ValueError(f"u must have shape (N, 2) = ({lattice.num_vertices}, 2), got {u.shape}")
+    phi = np.asarray(phi)
+    if phi.shape != (lattice.num_cells,):
+        raise ValueError(f"phi must have shape (M,) = ({lattice.num_cells},), got {phi.shape}")
+    fixed = lattice.fixed_vertices
+    u = np.where(fixed[:, None], 0.0, u)
+    c = lattice.cells
+    m = lattice.num_cells
+    wet = phi <= 0.5
+    nbr = lattice.neighbors
+    a, k = np.nonzero((nbr >= 0) & wet[:, None])
+    b = nbr[a, k]
+    keep = wet[b]
+    graph = sp.coo_matrix((np.ones(int(keep.sum())), (a[keep], b[keep])), shape=(m, m))
+    _, label = csgraph.connected_components(graph, directed=False)
+    anchored = np.unique(label[wet & fixed[c].any(axis=1)])
+    attached = wet & np.isin(label, anchored)
+    given = fixed.copy()
+    given[c[attached].ravel()] = True
+    free = np.flatnonzero(~given)
+    if free.size == 0:
+        return u
+    n = lattice.num_vertices
+    e = sp.coo_matrix(
+        (np.ones(c.size), (c.ravel(), np.roll(c, -1, axis=1).ravel())), shape=(n, n)
+    ).tocsr()
+    adj = ((e + e.T) > 0).astype(np.float64)
+    lap = (sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj).tocsr()
+    known = np.flatnonzero(given)
+    # Every vertex is connected through the lattice to the fixed row, so the block is
+    # nonsingular.
+    rhs = -(lap[free][:, known] @ u[known])
+    u[free] = np.asarray(spla.spsolve(lap[free][:, free].tocsc(), rhs)).reshape(free.size, 2)
+    return u
