@@ -12,16 +12,22 @@ import numpy as np
 __all__ = ["volumetric_strain_np", "cell_polygons", "drawn_displacement"]
 
 
+def _displacements(lattice, u) -> np.ndarray:
+    """``u`` as a float64 ``(N, 2)`` array with the fixed bottom row set to 0 (the energy never
+    reads it); a wrong shape raises ValueError naming ``u``."""
+    u = np.asarray(u, dtype=np.float64)
+    if u.shape != (lattice.num_vertices, 2):
+        raise ValueError(f"u must have shape (N, 2) = ({lattice.num_vertices}, 2), got {u.shape}")
+    return np.where(lattice.fixed_vertices[:, None], 0.0, u)
+
+
 def volumetric_strain_np(lattice, u) -> np.ndarray:
     """``tr U_m`` per cell in NumPy, ``(M,)``, from vertex displacements ``u`` ``(N, 2)``.
 
     Same as :func:`jaxcrack.volumetric_strain` (bottom-row displacements taken as 0), without
     dispatching to JAX.
     """
-    u = np.asarray(u, dtype=np.float64)
-    if u.shape != (lattice.num_vertices, 2):
-        raise ValueError(f"u must have shape (N, 2) = ({lattice.num_vertices}, 2), got {u.shape}")
-    u = np.where(lattice.fixed_vertices[:, None], 0.0, u)
+    u = _displacements(lattice, u)
     uc = u[lattice.cells]  # (M, 3, 2)
     B = lattice.shape_gradients  # (M, 3, 2)
     return np.einsum("mai,mai->m", uc, B)
@@ -44,13 +50,7 @@ def cell_polygons(lattice, u=None, scale: float = 1.0) -> np.ndarray:
     seam = (y.max(axis=1) - y.min(axis=1)) > lattice.ny / 2
     y[seam] = np.where(y[seam] < lattice.ny / 2, y[seam] + lattice.ny, y[seam])
     if u is not None:
-        u = np.asarray(u, dtype=np.float64)
-        if u.shape != (lattice.num_vertices, 2):
-            raise ValueError(
-                f"u must have shape (N, 2) = ({lattice.num_vertices}, 2), got {u.shape}"
-            )
-        u = np.where(lattice.fixed_vertices[:, None], 0.0, u)
-        ref = ref + float(scale) * u[lattice.cells]
+        ref = ref + float(scale) * _displacements(lattice, u)[lattice.cells]
     return ref[..., ::-1].copy()
 
 
@@ -76,14 +76,11 @@ def drawn_displacement(lattice, u, phi) -> np.ndarray:
     import scipy.sparse.csgraph as csgraph
     import scipy.sparse.linalg as spla
 
-    u = np.asarray(u, dtype=np.float64)
-    if u.shape != (lattice.num_vertices, 2):
-        raise ValueError(f"u must have shape (N, 2) = ({lattice.num_vertices}, 2), got {u.shape}")
+    u = _displacements(lattice, u)
     phi = np.asarray(phi)
     if phi.shape != (lattice.num_cells,):
         raise ValueError(f"phi must have shape (M,) = ({lattice.num_cells},), got {phi.shape}")
     fixed = lattice.fixed_vertices
-    u = np.where(fixed[:, None], 0.0, u)
     c = lattice.cells
     m = lattice.num_cells
     wet = phi <= 0.5
