@@ -231,6 +231,38 @@ def test_rundir_store_continues_an_interrupted_run_from_its_pack(
     assert again["snapshots"] == d["snapshots"]
 
 
+def test_draw_unfinished_draws_a_stopped_run_without_computing(tmp_path, monkeypatch):
+    """--draw-unfinished makes the figure from what the store holds: a run stopped after 7
+    events is drawn with those 7 events, nothing runs (a Runner would raise), the pack is left
+    as it was, and the JSON lists the run as unfinished."""
+    import jaxcrack.invasion
+
+    common = _mod("common")
+    monkeypatch.setattr(common, "UNFINISHED", {})
+    monkeypatch.setattr(common, "STOP_AFTER_EVENTS", 7)
+    with pytest.raises(common.Interrupted):
+        _fig2_rundir(tmp_path)
+    monkeypatch.setattr(common, "STOP_AFTER_EVENTS", None)
+    (pack,) = (tmp_path / "runs").glob("*.tar.xz")
+    before = pack.read_bytes()
+
+    def no_runs(*a, **k):
+        raise AssertionError("--draw-unfinished computed a run")
+
+    monkeypatch.setattr(jaxcrack.invasion, "Runner", no_runs)
+    argv = ["--scale", "smoke", "--store", "rundir", "--out", str(tmp_path), "--no-progress"]
+    d = _mod("fig2_drying").main(argv + ["--draw-unfinished"])
+    assert d["run"]["n_events"] == 7 and d["run"]["stop_reason"] == "interrupted"
+    js = json.loads((tmp_path / "fig2_drying.json").read_text())
+    assert js["unfinished_runs"] == {
+        pack.name.split(".")[0]: {"events": 7, "stop_reason": "interrupted"}
+    }
+    assert pack.read_bytes() == before
+    for bad in (["--draw-unfinished", "--no-cache"], ["--draw-unfinished", "--store", "pickle"]):
+        with pytest.raises(SystemExit, match="draw-unfinished"):
+            _mod("fig2_drying").main(["--scale", "smoke", "--out", str(tmp_path)] + bad)
+
+
 def test_script_main_ends_a_stopped_run_with_status_130(capsys):
     common = _mod("common")
 

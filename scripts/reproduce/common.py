@@ -102,6 +102,12 @@ def parser(description: str) -> argparse.ArgumentParser:
         "LocalCluster of this many single-threaded worker processes (default 1: in this process)",
     )
     ap.add_argument(
+        "--draw-unfinished",
+        action="store_true",
+        help="with --store rundir, compute nothing: draw every run as far as its store holds "
+        "it (a provisional figure; its JSON lists the unfinished runs)",
+    )
+    ap.add_argument(
         "--progress",
         action=argparse.BooleanOptionalAction,
         default=None,
@@ -119,6 +125,12 @@ def resolve(args: argparse.Namespace) -> argparse.Namespace:
         args.store = "rundir" if args.scale == "paper" else "pickle"
     if not (isinstance(args.workers, int) and args.workers >= 1):
         raise SystemExit(f"--workers must be an integer >= 1, got {args.workers!r}")
+    if getattr(args, "draw_unfinished", False) and getattr(args, "no_cache", False):
+        raise SystemExit("--draw-unfinished draws the stored runs; it cannot go with --no-cache")
+    if getattr(args, "draw_unfinished", False) and args.store != "rundir":
+        raise SystemExit(
+            "--draw-unfinished needs --store rundir (the pickle store keeps only finished runs)"
+        )
     return args
 
 
@@ -188,6 +200,9 @@ def write_json(args, name: str, data: dict, t0: float) -> Path:
     data["scale"] = args.scale
     data["wall_s"] = time.time() - t0
     data["machine"] = machine()
+    if UNFINISHED:
+        # --draw-unfinished: the figure is provisional; these runs are drawn as far as they got.
+        data["unfinished_runs"] = dict(UNFINISHED)
     path = args.out / f"{name}.json"
     path.write_text(json.dumps(_jsonable(data), indent=1, allow_nan=False) + "\n")
     return path
@@ -199,6 +214,16 @@ def write_png(args, name: str, fig, max_bytes: int = 280_000) -> Path:
     import io
 
     path = args.out / f"{name}.png"
+    if UNFINISHED:
+        fig.text(
+            0.005,
+            0.005,
+            f"PROVISIONAL: {len(UNFINISHED)} run(s) unfinished (--draw-unfinished)",
+            ha="left",
+            va="bottom",
+            fontsize=8,
+            color="tab:red",
+        )
     for dpi in (DPI, 95, 80, 65):
         buf = io.BytesIO()
         fig.savefig(buf, format="png", dpi=dpi)
@@ -258,6 +283,8 @@ def prefetch(args, kwargs_list) -> None:
     ``kwargs_list`` (keywords of :func:`run`) in parallel on a dask LocalCluster, so that the
     :func:`run` calls that follow load them; otherwise nothing (each :func:`run` computes its
     own)."""
+    if getattr(args, "draw_unfinished", False):
+        return
     if getattr(args, "store", "pickle") == "rundir" and getattr(args, "workers", 1) > 1:
         _prefetch(args, [(_spec(args, **kw), kw.get("keep_snapshots")) for kw in kwargs_list])
 
@@ -318,6 +345,8 @@ CHECKPOINT_SECONDS = 300.0
 # Tests set this to stop every run-directory run after so many events of the current call, as
 # a signal would (the run is checkpointed, packed, and Interrupted is raised).
 STOP_AFTER_EVENTS = None
+# --draw-unfinished: key -> {"events", "stop_reason"} of every run drawn before it finished
+UNFINISHED: dict = {}
 _STOP = {"signal": None}
 # Keys of the runs that --no-cache has already recomputed in this process: figures that share a
 # run (run_all passes --no-cache to every script) compute it once, as without --no-cache.
@@ -513,6 +542,12 @@ def _run_dir(args, spec, keep_snapshots, load=True):
     cb = Callbacks(on_event=on_event, on_checkpoint=on_checkpoint, on_message=on_message)
     m = _manifest(local)
     cached = m is not None and m.get("status") == "finished"
+    if not cached and getattr(args, "draw_unfinished", False):
+        if m is None:
+            raise SystemExit(f"--draw-unfinished: run {key} ({spec}) has no stored events yet")
+        cached = True  # nothing is computed; the result is the stored state
+        res = jc.load_run(local)
+        UNFINISHED[key] = {"events": res.n_events, "stop_reason": res.stop_reason}
     if not cached:
         with _stop_signals(), warnings.catch_warnings():
             # Counted in run.json (n_nonconverged), as the pickle store counts the warnings.

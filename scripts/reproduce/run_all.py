@@ -41,6 +41,8 @@ def main(argv=None):
     fwd += ["--workers", str(args.workers)]
     if args.no_cache:
         fwd.append("--no-cache")
+    if args.draw_unfinished:
+        fwd.append("--draw-unfinished")
     if args.progress is not None:
         fwd.append("--progress" if args.progress else "--no-progress")
     timings, failed, interrupted = {}, [], False
