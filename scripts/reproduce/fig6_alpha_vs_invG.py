@@ -144,7 +144,10 @@ def sweep(args):
                 "nonconverged_fraction": float(
                     np.mean([common.nonconverged_fraction(r) for r in runs])
                 ),
-                "wall_s": float(sum(getattr(r, "wall_s", 0.0) for r in runs if not r.cached)),
+                # compute time of the point's runs, whichever process computed them (a run
+                # directory sums its sessions; a pickled result keeps its own)
+                "wall_s": float(sum(getattr(r, "wall_s", 0.0) for r in runs)),
+                "events_total": int(sum(r.n_events for r in runs)),
             }
         )
         onset.extend(onset_rows(runs, K, G, dg))
