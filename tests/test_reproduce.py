@@ -109,6 +109,12 @@ def test_fig6_fig7_share_the_sweep(smoke):
     assert [p["alpha_prime"] for p in d6["points"]] == [p["alpha_prime"] for p in d7["points"]]
     for p in d6["points"]:
         assert _finite(p["alpha_prime"]) and _finite(p["Gamma"])
+        # a point's cost is that of its runs, also when they come from the store
+        assert p["wall_s"] > 0 and p["events_total"] == round(p["events_mean"] * p["seeds"])
+    again = _mod("fig6_alpha_vs_invG").main(
+        ["--scale", "smoke", "--out", str(out), "--no-progress"]
+    )
+    assert [p["wall_s"] for p in again["points"]] == [p["wall_s"] for p in d6["points"]]
     oc = d6["onset_check"]
     assert oc["runs"] > 0 and 0.0 <= oc["max_abs_diff_in_dp"] < 1.0
     assert oc["first_cell_is_min_gamma_top_all"]
