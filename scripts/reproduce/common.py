@@ -290,6 +290,9 @@ def prefetch(args, kwargs_list) -> None:
 
 
 def _spec(args, *, n, K, G, dgamma, seed=0, snapshot_every=None, keep_snapshots=None, **stops):
+    # K, G, dgamma as floats: the key hashes the spec's JSON, where 500 and 500.0 differ, and
+    # the figure scripts write them as floats (an int G once keyed a second copy of a run).
+    K, G, dgamma = float(K), float(G), float(dgamma)
     spec = dict(n=n, K=K, G=G, dgamma=dgamma, seed=seed, snapshot_every=snapshot_every, **stops)
     solver = SOLVER.get(args.scale)
     if solver is not None:
