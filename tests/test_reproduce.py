@@ -244,7 +244,6 @@ def test_draw_unfinished_draws_a_stopped_run_without_computing(tmp_path, monkeyp
     import jaxcrack.invasion
 
     common = _mod("common")
-    monkeypatch.setattr(common, "UNFINISHED", {})
     monkeypatch.setattr(common, "STOP_AFTER_EVENTS", 7)
     with pytest.raises(common.Interrupted):
         _fig2_rundir(tmp_path)

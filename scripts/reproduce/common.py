@@ -131,6 +131,9 @@ def resolve(args: argparse.Namespace) -> argparse.Namespace:
         raise SystemExit(
             "--draw-unfinished needs --store rundir (the pickle store keeps only finished runs)"
         )
+    # --draw-unfinished: key -> {"events", "stop_reason"} of each run this call draws before it
+    # finished (per call, so that run_all's later figures are not stamped by an earlier one)
+    args.unfinished = {}
     return args
 
 
@@ -200,9 +203,9 @@ def write_json(args, name: str, data: dict, t0: float) -> Path:
     data["scale"] = args.scale
     data["wall_s"] = time.time() - t0
     data["machine"] = machine()
-    if UNFINISHED:
+    if getattr(args, "unfinished", None):
         # --draw-unfinished: the figure is provisional; these runs are drawn as far as they got.
-        data["unfinished_runs"] = dict(UNFINISHED)
+        data["unfinished_runs"] = dict(args.unfinished)
     path = args.out / f"{name}.json"
     path.write_text(json.dumps(_jsonable(data), indent=1, allow_nan=False) + "\n")
     return path
@@ -214,11 +217,11 @@ def write_png(args, name: str, fig, max_bytes: int = 280_000) -> Path:
     import io
 
     path = args.out / f"{name}.png"
-    if UNFINISHED:
+    if getattr(args, "unfinished", None):
         fig.text(
             0.005,
             0.005,
-            f"PROVISIONAL: {len(UNFINISHED)} run(s) unfinished (--draw-unfinished)",
+            f"PROVISIONAL: {len(args.unfinished)} run(s) unfinished (--draw-unfinished)",
             ha="left",
             va="bottom",
             fontsize=8,
@@ -348,8 +351,6 @@ CHECKPOINT_SECONDS = 300.0
 # Tests set this to stop every run-directory run after so many events of the current call, as
 # a signal would (the run is checkpointed, packed, and Interrupted is raised).
 STOP_AFTER_EVENTS = None
-# --draw-unfinished: key -> {"events", "stop_reason"} of every run drawn before it finished
-UNFINISHED: dict = {}
 _STOP = {"signal": None}
 # Keys of the runs that --no-cache has already recomputed in this process: figures that share a
 # run (run_all passes --no-cache to every script) compute it once, as without --no-cache.
@@ -545,12 +546,11 @@ def _run_dir(args, spec, keep_snapshots, load=True):
     cb = Callbacks(on_event=on_event, on_checkpoint=on_checkpoint, on_message=on_message)
     m = _manifest(local)
     cached = m is not None and m.get("status") == "finished"
-    if not cached and getattr(args, "draw_unfinished", False):
-        if m is None:
-            raise SystemExit(f"--draw-unfinished: run {key} ({spec}) has no stored events yet")
+    drawn_unfinished = not cached and getattr(args, "draw_unfinished", False)
+    if drawn_unfinished and m is None:
+        raise SystemExit(f"--draw-unfinished: run {key} ({spec}) has no stored events yet")
+    if drawn_unfinished:
         cached = True  # nothing is computed; the result is the stored state
-        res = jc.load_run(local)
-        UNFINISHED[key] = {"events": res.n_events, "stop_reason": res.stop_reason}
     if not cached:
         with _stop_signals(), warnings.catch_warnings():
             # Counted in run.json (n_nonconverged), as the pickle store counts the warnings.
@@ -588,6 +588,8 @@ def _run_dir(args, spec, keep_snapshots, load=True):
     if not load:
         return None
     res = jc.load_run(local)
+    if drawn_unfinished:
+        args.unfinished[key] = {"events": res.n_events, "stop_reason": res.stop_reason}
     m = _manifest(local)
     res.wall_s = float(m.get("wall_time_s") or 0.0)
     res.n_warnings = int(m.get("n_nonconverged") or 0)
