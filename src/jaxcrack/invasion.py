@@ -27,6 +27,7 @@ from .disorder import check_gamma, warn_gamma_range
 from .initial import check_initial_phi, start_index
 from .lanes import cpu_cores, run_to_end
 from .lattice import TriangularLattice, check_run_memory
+from .machine import compiled_machine
 from .options import RelaxOptions, RunOptions
 from .params import Params
 from .results import ResumePoint, SimulationResult, Snapshot, make_result, versions
@@ -57,8 +58,9 @@ __all__ = [
 # Default p_max = p_onset + this many dgamma: past it even a rigid lattice has dried every
 # reachable cell.
 DEFAULT_P_MAX_DGAMMAS = 20.0
-# How simulate_batch runs its lanes: one vmapped step, or single-lane steps on host threads.
-LANE_MODES = ("vmap", "threads")
+# How simulate_batch runs its lanes: one vmapped step, single-lane steps on host threads, or
+# the per-lane state machine of jaxcrack.machine.
+LANE_MODES = ("vmap", "threads", "machine")
 # The keyword defaults of simulate and simulate_batch are RunOptions' own.
 _DEFAULTS = RunOptions()
 
@@ -156,9 +158,14 @@ class Runner:
         initial_phi=None,
         p_start=None,
         relax_options: RelaxOptions | None = None,
+        machine: bool = False,
         **run_kwargs,
     ):
         require_x64()
+        if machine and not batched:
+            raise ValueError("machine=True runs batched lanes: pass batched=True")
+        if machine and shard:
+            raise ValueError("machine=True runs on one device: shard=True is for vmapped lanes")
         opts = _run_options(options, run_kwargs)
         relax_options = _relax_options(opts, relax_options)
         if isinstance(lattice, TriangularLattice):
@@ -177,7 +184,8 @@ class Runner:
         self.gamma_b = gamma_b
         self.batched = bool(batched)
         self.B = gamma_b.shape[0]
-        self.n_shards = seed_shards(self.B, shard) if self.batched else 1
+        self.machine = bool(machine)
+        self.n_shards = seed_shards(self.B, shard) if self.batched and not machine else 1
         # Idle copies of the last lane fill the final device's block (they start done).
         self._n_lanes = -(-self.B // self.n_shards) * self.n_shards
         self.relax_options = relax_options
@@ -216,9 +224,12 @@ class Runner:
         pad = self._n_lanes - self.B
         gamma_j = jnp.asarray(np.concatenate([gamma_b, np.repeat(gamma_b[-1:], pad, axis=0)]))
         self._gamma_in = gamma_j if self.batched else gamma_j[0]
-        self._step = compiled_advance(
-            lattice, self.relax_options, self.batched, self.n_shards, opts.p_search
-        )
+        if self.machine:
+            machine_start, self._step = compiled_machine(lattice, self.relax_options, opts.p_search)
+        else:
+            self._step = compiled_advance(
+                lattice, self.relax_options, self.batched, self.n_shards, opts.p_search
+            )
         self.columns = [{name: [] for name, _ in COLUMNS} for _ in range(self.B)]
         self.snapshots = [[] for _ in range(self.B)]
         self.stop_override = [None] * self.B
@@ -237,10 +248,12 @@ class Runner:
             state = state._replace(u=self._polish_start(state, n0 * dp))
             if not self.batched:
                 state = jax.tree_util.tree_map(lambda x: x[0], state)
+            if self.machine:
+                state = machine_start(state, self._gamma_in, params)
             self.state = state
         else:
             self._load(resume)
-        self._done = np.atleast_1d(np.asarray(jax.device_get(self.state.done))).copy()
+        self._done = np.atleast_1d(np.asarray(jax.device_get(self._event_state.done))).copy()
 
     def _polish_start(self, state, p):
         """Relax the start state. The analytic uniaxial state is exact (max|grad| ~ 1e-14) when
@@ -358,9 +371,14 @@ class Runner:
 
     # ------------------------------------------------------------------ state out
 
+    @property
+    def _event_state(self) -> InvasionState:
+        # The lanes at their last event boundary (the machine also holds events in progress).
+        return self.state.event if self.machine else self.state
+
     def lane_state(self, lane: int = 0) -> InvasionState:
         """The lane's current :class:`InvasionState` as NumPy values."""
-        st = jax.device_get(self.state)
+        st = jax.device_get(self._event_state)
         if self.batched:
             return _lane(st, lane)
         return jax.tree_util.tree_map(np.asarray, st)
@@ -597,6 +615,13 @@ def simulate_batch(
     no other lane, and each result is bit for bit ``simulate(lattice, gammas[b], params,
     ...)``. On a CPU this is the faster mode (docs/benchmarks.md, "Lanes on threads"); on a GPU
     vmapped lanes fill the device and threads do not.
+
+    ``lanes="machine"``: one compiled program for all lanes, as ``"vmap"``, but without
+    lockstep: each lane runs its own phase (one solver iteration per trip of one flat loop,
+    :mod:`jaxcrack.machine`), so no lane waits for another's relaxation or pressure search.
+    Each lane makes the flips of its :func:`simulate` run (equal to rounding). It pays for the
+    L-BFGS first stage of ``"lbfgs"``, ``"plbfgs"``, ``"plbfgs-strip"`` and ``"auto"``; the
+    other solvers run each lane's event whole, one lane after another. One device.
     """
     require_x64()
     if lanes not in LANE_MODES:
@@ -606,7 +631,7 @@ def simulate_batch(
             raise ValueError("workers is for lanes='threads' only")
         if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
             raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
-    if lanes == "threads" and shard:
+    if lanes != "vmap" and shard:
         raise ValueError("shard=True splits vmapped lanes over devices: use lanes='vmap'")
     options = RunOptions(
         stop_depth, stop_dry_fraction, max_events, p_max, solver, gtol, maxiter,
@@ -629,6 +654,7 @@ def simulate_batch(
         shard=shard,
         initial_phi=initial_phi,
         p_start=p_start,
+        **({"machine": True} if lanes == "machine" else {}),
     )
 
 

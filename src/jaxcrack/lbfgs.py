@@ -16,7 +16,16 @@ from jax import lax
 from .contract import inf_norm, relax_info
 from .linesearch import wolfe_line_search
 
-__all__ = ["MEMORY", "lbfgs_minimize", "two_loop"]
+__all__ = [
+    "MEMORY",
+    "LBFGSState",
+    "lbfgs_init",
+    "lbfgs_running",
+    "lbfgs_iteration",
+    "lbfgs_info",
+    "lbfgs_minimize",
+    "two_loop",
+]
 
 # Stored curvature pairs.
 MEMORY = 10
@@ -25,7 +34,15 @@ MEMORY = 10
 CRAWL_STEP = 1e-3
 
 
-class _LBFGSState(NamedTuple):
+class LBFGSState(NamedTuple):
+    """The iterate of :func:`lbfgs_minimize` (a pytree of fixed shapes, so a caller may keep it
+    between calls, as the per-lane machine of :mod:`jaxcrack.machine` does).
+
+    x, g: ``(n,)`` point and gradient; f: ``J~`` (0 without ``value_and_grad_fn``); S, Y:
+    ``(memory, n)`` curvature pairs, rho ``(memory,)``; count: stored pairs (0: restart);
+    it, nge: iterations and gradient evaluations so far; stalled: a failed search from a fresh
+    start; short: consecutive short steps (``crawl_limit``)."""
+
     x: jax.Array
     f: jax.Array
     g: jax.Array
@@ -105,13 +122,32 @@ def lbfgs_minimize(
     Returns:
       ``(x, RelaxInfo)``.
     """
-    n = x0.shape[0]
     vg_fn = value_and_grad_fn
-    if vg_fn is None:
+    s = lax.while_loop(
+        lambda s: lbfgs_running(s, gtol, maxiter, crawl_limit),
+        lambda s: lbfgs_iteration(
+            s,
+            grad_fn,
+            vg_fn,
+            memory=memory,
+            first_step=first_step,
+            hinv=hinv,
+            armijo_ftol=armijo_ftol,
+        ),
+        lbfgs_init(grad_fn, x0, memory, vg_fn),
+    )
+    return s.x, lbfgs_info(s, gtol)
+
+
+def lbfgs_init(grad_fn, x0, memory: int = MEMORY, value_and_grad_fn=None) -> LBFGSState:
+    """The :class:`LBFGSState` at the start ``x0`` ``(n,)``: one gradient (and value)
+    evaluation, an empty history."""
+    n = x0.shape[0]
+    if value_and_grad_fn is None:
         f0, g0 = jnp.zeros((), x0.dtype), grad_fn(x0)
     else:
-        f0, g0 = vg_fn(x0)
-    init = _LBFGSState(
+        f0, g0 = value_and_grad_fn(x0)
+    return LBFGSState(
         x=x0,
         f=f0,
         g=g0,
@@ -125,63 +161,78 @@ def lbfgs_minimize(
         short=jnp.array(0),
     )
 
-    def cond(s):
-        gn = inf_norm(s.g)
-        go = (gn > gtol) & jnp.isfinite(gn) & (s.it < maxiter) & ~s.stalled
-        return go & (s.short < crawl_limit) if crawl_limit > 0 else go
 
-    def body(s):
-        # With no stored pairs the two-loop recursion already returns the preconditioned
-        # steepest-descent direction; it is recomputed only if the quasi-Newton direction is not
-        # a descent direction (rare; lax.cond skips the extra preconditioner solve otherwise).
-        d = two_loop(s.g, s.S, s.Y, s.rho, s.count, memory, hinv)
-        dphi0 = jnp.vdot(s.g, d)
-        gn = inf_norm(s.g)
-
-        def steepest(g):
-            if hinv is None:
-                return -g * (first_step / jnp.where(gn > 0, gn, 1.0))
-            return -hinv(g)
-
-        fresh = (s.count == 0) | ~(dphi0 < 0) | ~jnp.isfinite(dphi0)
-        if hinv is None:
-            d = jnp.where(fresh, steepest(s.g), d)
-        else:
-            d = lax.cond(~(dphi0 < 0) | ~jnp.isfinite(dphi0), steepest, lambda g: d, s.g)
-        dphi0 = jnp.vdot(s.g, d)
-        a, f_new, g_new, nev, ok = wolfe_line_search(
-            vg_fn, grad_fn, s.x, d, dphi0, jnp.ones((), s.x.dtype), s.f, ftol=armijo_ftol
-        )
-        step = a * d
-        y = g_new - s.g
-        sy = jnp.vdot(step, y)
-        good = ok & (sy > 1e-14 * jnp.sqrt(jnp.vdot(step, step) * jnp.vdot(y, y)))
-        slot = s.count % memory
-        # Only one history row changes; a pair with rho = 0 is ignored by the recursion, so a
-        # reset clears rho and the counter instead of copying the whole (m, n) history.
-        S = s.S.at[slot].set(jnp.where(good, step, s.S[slot]))
-        Y = s.Y.at[slot].set(jnp.where(good, y, s.Y[slot]))
-        rho = s.rho.at[slot].set(jnp.where(good, 1.0 / jnp.where(sy != 0, sy, 1.0), s.rho[slot]))
-        moved = a > 0
-        # A failed search from a fresh (steepest-descent) start cannot make progress: stop and
-        # report non-convergence rather than spin until maxiter.
-        reset = ~ok
-        count = jnp.where(good, s.count + 1, jnp.where(reset, 0, s.count))
-        rho = jnp.where(reset, jnp.zeros_like(rho), rho)
-        return _LBFGSState(
-            x=jnp.where(moved, s.x + step, s.x),
-            f=jnp.where(moved, f_new, s.f),
-            g=jnp.where(moved, g_new, s.g),
-            S=S,
-            Y=Y,
-            rho=rho,
-            count=count,
-            it=s.it + 1,
-            nge=s.nge + nev,
-            stalled=~moved & fresh,
-            short=jnp.where(a < CRAWL_STEP, s.short + 1, 0),
-        )
-
-    s = lax.while_loop(cond, body, init)
+def lbfgs_running(s: LBFGSState, gtol, maxiter, crawl_limit: int = 0):
+    """Whether :func:`lbfgs_minimize` takes another iteration from ``s`` (bool scalar)."""
     gn = inf_norm(s.g)
-    return s.x, relax_info(s.it, s.nge, gn, s.x, gtol)
+    go = (gn > gtol) & jnp.isfinite(gn) & (s.it < maxiter) & ~s.stalled
+    return go & (s.short < crawl_limit) if crawl_limit > 0 else go
+
+
+def lbfgs_iteration(
+    s: LBFGSState,
+    grad_fn,
+    value_and_grad_fn=None,
+    *,
+    memory: int = MEMORY,
+    first_step: float = 1e-3,
+    hinv=None,
+    armijo_ftol: float = 0.0,
+) -> LBFGSState:
+    """One iteration of :func:`lbfgs_minimize` (direction, line search, history update)."""
+    vg_fn = value_and_grad_fn
+    # With no stored pairs the two-loop recursion already returns the preconditioned
+    # steepest-descent direction; it is recomputed only if the quasi-Newton direction is not
+    # a descent direction (rare; lax.cond skips the extra preconditioner solve otherwise).
+    d = two_loop(s.g, s.S, s.Y, s.rho, s.count, memory, hinv)
+    dphi0 = jnp.vdot(s.g, d)
+    gn = inf_norm(s.g)
+
+    def steepest(g):
+        if hinv is None:
+            return -g * (first_step / jnp.where(gn > 0, gn, 1.0))
+        return -hinv(g)
+
+    fresh = (s.count == 0) | ~(dphi0 < 0) | ~jnp.isfinite(dphi0)
+    if hinv is None:
+        d = jnp.where(fresh, steepest(s.g), d)
+    else:
+        d = lax.cond(~(dphi0 < 0) | ~jnp.isfinite(dphi0), steepest, lambda g: d, s.g)
+    dphi0 = jnp.vdot(s.g, d)
+    a, f_new, g_new, nev, ok = wolfe_line_search(
+        vg_fn, grad_fn, s.x, d, dphi0, jnp.ones((), s.x.dtype), s.f, ftol=armijo_ftol
+    )
+    step = a * d
+    y = g_new - s.g
+    sy = jnp.vdot(step, y)
+    good = ok & (sy > 1e-14 * jnp.sqrt(jnp.vdot(step, step) * jnp.vdot(y, y)))
+    slot = s.count % memory
+    # Only one history row changes; a pair with rho = 0 is ignored by the recursion, so a
+    # reset clears rho and the counter instead of copying the whole (m, n) history.
+    S = s.S.at[slot].set(jnp.where(good, step, s.S[slot]))
+    Y = s.Y.at[slot].set(jnp.where(good, y, s.Y[slot]))
+    rho = s.rho.at[slot].set(jnp.where(good, 1.0 / jnp.where(sy != 0, sy, 1.0), s.rho[slot]))
+    moved = a > 0
+    # A failed search from a fresh (steepest-descent) start cannot make progress: stop and
+    # report non-convergence rather than spin until maxiter.
+    reset = ~ok
+    count = jnp.where(good, s.count + 1, jnp.where(reset, 0, s.count))
+    rho = jnp.where(reset, jnp.zeros_like(rho), rho)
+    return LBFGSState(
+        x=jnp.where(moved, s.x + step, s.x),
+        f=jnp.where(moved, f_new, s.f),
+        g=jnp.where(moved, g_new, s.g),
+        S=S,
+        Y=Y,
+        rho=rho,
+        count=count,
+        it=s.it + 1,
+        nge=s.nge + nev,
+        stalled=~moved & fresh,
+        short=jnp.where(a < CRAWL_STEP, s.short + 1, 0),
+    )
+
+
+def lbfgs_info(s: LBFGSState, gtol):
+    """The :class:`~jaxcrack.contract.RelaxInfo` of the iterate ``s``."""
+    return relax_info(s.it, s.nge, inf_norm(s.g), s.x, gtol)

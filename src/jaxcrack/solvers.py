@@ -29,6 +29,9 @@ of the compile-cache key.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import NamedTuple
+
 import jax.numpy as jnp
 from jax import lax
 
@@ -46,6 +49,10 @@ __all__ = [
     "RESTART_CHUNK",
     "KEEPS_CONVERGED_START",
     "preconditioner",
+    "preconditioner_factor",
+    "FirstStage",
+    "first_stage",
+    "descent_value_and_grad",
     "hess_blocks",
     "current_preconditioner",
     "fallback",
@@ -60,14 +67,19 @@ AUTO_NEWTON_ITERATIONS = 50
 RESTART_CHUNK = 300
 
 
-def preconditioner(lattice, p, params, x=None):
-    """``q -> P^{-1} q`` for the uniform-state operator at ``p``, or (given the state ``x``
+def preconditioner_factor(lattice, p, params, x=None) -> precond.BlockFactor:
+    """The factorised uniform-state operator at ``p``, or (given the state ``x``
     ``(2 N_free,)``) the strip-homogenised operator of its per-cell Hessians."""
     H = precond.uniform_gradient_hessian(lattice, p, params)
     if x is not None:
         Hc = precond.cell_gradient_hessians(lattice, free_to_full(lattice, x), params)
         H = precond.strip_average(lattice, Hc, H)
-    factor = precond.factorize(lattice, H)
+    return precond.factorize(lattice, H)
+
+
+def preconditioner(lattice, p, params, x=None):
+    """``q -> P^{-1} q`` for the operator of :func:`preconditioner_factor`."""
+    factor = preconditioner_factor(lattice, p, params, x)
     return lambda q: precond.apply_inverse(lattice, factor, q)
 
 
@@ -81,7 +93,8 @@ def hess_blocks(lattice, params):
     return blocks
 
 
-def _descent_vg(pb: Problem, opts: RelaxOptions):
+def descent_value_and_grad(pb: Problem, opts: RelaxOptions):
+    """The ``value_and_grad_fn`` the L-BFGS stages pass (``None`` without the descent test)."""
     # With J~ beside the gradient, the L-BFGS line search also tests the energy decrease.
     return pb.value_and_grad_fn if opts.descent_line_search else None
 
@@ -93,7 +106,7 @@ def _plbfgs_stage(pb, x0, opts, maxiter, x_strip=None):
         opts.gtol,
         maxiter,
         hinv=preconditioner(pb.lattice, pb.p, pb.params, x_strip),
-        value_and_grad_fn=_descent_vg(pb, opts),
+        value_and_grad_fn=descent_value_and_grad(pb, opts),
         armijo_ftol=opts.armijo_ftol,
     )
 
@@ -104,7 +117,7 @@ def _lbfgs(pb, x0, opts):
         x0,
         opts.gtol,
         opts.iteration_cap,
-        value_and_grad_fn=_descent_vg(pb, opts),
+        value_and_grad_fn=descent_value_and_grad(pb, opts),
         armijo_ftol=opts.armijo_ftol,
     )
 
@@ -154,7 +167,7 @@ def _current_descent(pb, x0, opts, previous, maxiter, crawl=0):
             opts.gtol,
             maxiter - it,
             hinv=current_preconditioner(pb, x, opts),
-            value_and_grad_fn=_descent_vg(pb, opts),
+            value_and_grad_fn=descent_value_and_grad(pb, opts),
             armijo_ftol=opts.armijo_ftol,
             crawl_limit=crawl,
         )
@@ -310,7 +323,8 @@ def _auto_current_continue(pb, x0, opts, previous):
 
 
 _NEWTON_THEN_RESCUE = fallback(_auto_newton, _auto_rescue)
-_AUTO = fallback(_auto_descent, fallback(_NEWTON_THEN_RESCUE, _auto_continue))
+_AUTO_REST = fallback(_NEWTON_THEN_RESCUE, _auto_continue)
+_AUTO = fallback(_auto_descent, _AUTO_REST)
 
 
 def _auto_current_descent(pb, x0, opts, previous):
@@ -382,6 +396,41 @@ assert tuple(REGISTRY) == SOLVERS, "the registry and options.SOLVERS must list t
 # driver's skipping of the start relaxation at an equilibrium (invasion.Runner) is bitwise what
 # relaxing would give; tests/test_solver_contract.py checks the property for every name.
 KEEPS_CONVERGED_START = frozenset(SOLVERS) - {"jaxopt-lbfgs", "jaxopt-ncg"}
+
+
+class FirstStage(NamedTuple):
+    """A solver split into an L-BFGS first stage and the stages after it (see
+    :func:`first_stage`).
+
+    preconditioner: ``None`` (plain L-BFGS), ``"uniform"`` (the uniform-state operator at
+    ``p``) or ``"strip"`` (strip-homogenised at the warm start); maxiter: the stage's
+    iteration cap; rest: ``stage(problem, x, options, previous) -> (x, RelaxInfo)`` run where
+    the first stage did not converge (composed as :func:`fallback` does), or ``None``.
+    """
+
+    preconditioner: str | None
+    maxiter: int
+    rest: Callable | None
+
+
+def first_stage(opts: RelaxOptions) -> FirstStage | None:
+    """How ``opts.solver`` splits into an L-BFGS stage (:func:`jaxcrack.lbfgs.lbfgs_minimize`
+    with the value-and-gradient of :attr:`~jaxcrack.options.RelaxOptions.descent_line_search`)
+    and what follows it, so that a caller can run the first stage one iteration at a time
+    (the per-lane machine of :mod:`jaxcrack.machine`); ``None`` for a solver without one.
+    Running the returned stages gives the solver's own result."""
+    cap = opts.iteration_cap
+    if opts.solver == "lbfgs":
+        return FirstStage(None, cap, None)
+    if opts.solver == "plbfgs":
+        return FirstStage("uniform", cap, None)
+    if opts.solver == "plbfgs-strip":
+        return FirstStage("strip", cap, None)
+    if opts.solver == "auto":
+        if cap <= opts.auto_switch:
+            return FirstStage("uniform", cap, None)
+        return FirstStage("uniform", opts.auto_switch, _AUTO_REST)
+    return None
 
 
 def solve(pb: Problem, x0, opts: RelaxOptions) -> tuple:

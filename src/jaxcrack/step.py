@@ -47,7 +47,13 @@ __all__ = [
     "StepRecord",
     "Stops",
     "SEED_AXIS",
+    "PassCarry",
     "relax_state",
+    "begin_passes",
+    "passes_go_on",
+    "pass_problem",
+    "end_pass",
+    "finish_event",
     "advance",
     "seed_mesh",
     "over_lanes",
@@ -89,13 +95,17 @@ StepRecord.__doc__ = (
 )
 
 
-class _Pass(NamedTuple):
-    # The carry of advance's loop. (u_lo, k_lo): the last stable relaxed state; hi: the lowest
-    # tried unstable grid index (-1: none yet), u_hi its state (after the flip pass: the relaxed
-    # flipped state) and (cell, margin) its flip candidate; step: the next trial offset from
-    # k_lo; any_u: hi is the first unstable index, so the next pass flips; info: the RelaxInfo
-    # of the flip pass; n, nge, conv: the count, gradient evaluations and convergence of the
-    # search relaxations.
+class PassCarry(NamedTuple):
+    """The carry of :func:`advance`'s loop of passes (scalars per lane, ``u`` ``(N, 2)``).
+
+    (u_lo, k_lo): the last stable relaxed state and its grid index; hi: the lowest tried
+    unstable grid index (-1: none yet), u_hi its state (after the flip pass: the relaxed
+    flipped state) and (cell, margin) its flip candidate; step: the next trial offset from
+    k_lo; any_u: hi is the first unstable index, so the next pass flips; info: the RelaxInfo
+    of the flip pass; n, nge, conv: the count, gradient evaluations and convergence of the
+    search relaxations.
+    """
+
     u_lo: jax.Array
     k_lo: jax.Array
     u_hi: jax.Array
@@ -129,119 +139,100 @@ def relax_state(lattice, options: RelaxOptions, u, phi, p, params):
     return free_to_full(lattice, x), info
 
 
-def advance(
-    lattice,
-    options: RelaxOptions,
-    state: InvasionState,
-    gamma,
-    params: Params,
-    stops: Stops,
-    p_search: str = "step",
-):
-    """Advance one lane to its next flip (pure; see the module docstring).
+def _p_of(k, params):
+    return k.astype(jnp.float64) * params.dp
 
-    ``p_search`` (static): ``"step"`` relaxes at every grid pressure up to the first unstable
-    one; ``"bisect"`` tries the grid indices ``k + 1, k + 2, k + 4, ...`` from the last stable
-    one and then bisects between the last stable and the first unstable tried index, relaxing
-    only there (from the last stable state, scaled), so a gap of ``n`` grid steps costs about
-    ``2 log2 n`` relaxations instead of ``n``. Both give the first unstable grid index when
-    the set of unstable cells only grows with ``p`` at fixed ``phi`` (the margins ``s_m =
-    p (1 + tr U_m) - gamma_m`` increase with ``p``, as they do while ``|tr U| << 1``);
-    ``"bisect"`` cannot see an instability that appears and disappears again inside a gap.
 
-    Returns ``(new_state, StepRecord)``. A lane that is already done is returned unchanged.
-    """
-    dp = params.dp
-    active = ~state.done
-    growth = {"step": 1, "bisect": 2}[p_search]
+_GROWTH = {"step": 1, "bisect": 2}
 
-    def p_of(k):
-        return k.astype(jnp.float64) * dp
 
-    any0, cell0, margin0 = most_unstable(lattice, state.u, state.phi, p_of(state.p_index), gamma)
-    has_wet = jnp.any(state.phi < 0.5)
-
-    # One loop, one relaxation site: each pass either relaxes at a tried grid pressure (P2)
-    # or flips the most unstable cell and relaxes (P3, the last pass), so the solver is traced
-    # and compiled once per step, not twice. With growth 1 every pass tries k_lo + 1: plain
-    # stepping, operation for operation.
-    def cond(c: _Pass):
-        search = (c.hi >= 0) | (has_wet & (c.k_lo < stops.p_max_index))
-        return active & ~c.flipped & c.finite & (c.any_u | search)
-
-    def body(c: _Pass):
-        searching = ~c.any_u
-        j = jnp.where(
-            c.hi >= 0, (c.k_lo + c.hi) // 2, jnp.minimum(c.k_lo + c.step, stops.p_max_index)
-        )
-        p_old, p_new = p_of(c.k_lo), p_of(jnp.where(searching, j, c.hi))
-        scale = jnp.where(
-            p_old > 0, (p_new / jnp.where(p_old > 0, p_old, 1.0)) ** (1 / params.nu), 1.0
-        )
-        flipped_phi = c.phi.at[c.cell].set(1.0 - c.phi[c.cell])
-        u_new, info = relax_state(
-            lattice,
-            options,
-            jnp.where(searching, c.u_lo * scale, c.u_hi),
-            jnp.where(searching, c.phi, flipped_phi),
-            p_new,
-            params,
-        )
-        unstable, cell_j, margin_j = most_unstable(lattice, u_new, c.phi, p_new, gamma)
-        stable = searching & ~unstable
-        found = searching & unstable
-        k_lo = jnp.where(stable, j, c.k_lo)
-        hi = jnp.where(found, j, c.hi)
-        return _Pass(
-            u_lo=jnp.where(stable, u_new, c.u_lo),
-            k_lo=k_lo,
-            u_hi=jnp.where(found | c.any_u, u_new, c.u_hi),
-            hi=hi,
-            step=jnp.where(stable & (c.hi < 0), c.step * growth, c.step),
-            phi=jnp.where(searching, c.phi, flipped_phi),
-            any_u=c.any_u | (searching & (hi >= 0) & (hi == k_lo + 1)),
-            cell=jnp.where(found, cell_j, c.cell),
-            margin=jnp.where(found, margin_j, c.margin),
-            flipped=c.any_u,
-            info=jax.tree.map(lambda a, b: jnp.where(searching, b, a), info, c.info),
-            n=c.n + searching.astype(c.n.dtype),
-            nge=c.nge + jnp.where(searching, info.grad_evals, 0),
-            conv=c.conv & (c.any_u | info.converged),
-            finite=c.finite & jnp.all(jnp.isfinite(u_new)),
-        )
-
-    k0 = state.p_index
-    c = lax.while_loop(
-        cond,
-        body,
-        _Pass(
-            u_lo=state.u,
-            k_lo=k0,
-            u_hi=state.u,
-            hi=jnp.where(any0, k0, -1).astype(k0.dtype),
-            step=jnp.ones((), k0.dtype),
-            phi=state.phi,
-            any_u=any0,
-            cell=cell0,
-            margin=margin0,
-            flipped=jnp.array(False),
-            info=no_relaxation(),
-            n=jnp.array(0),
-            nge=jnp.array(0, jnp.int64),
-            conv=jnp.array(True),
-            finite=jnp.array(True),
-        ),
+def begin_passes(lattice, state: InvasionState, gamma, params: Params):
+    """The carry before the first pass of an event from ``state``, and whether the state has
+    a wet cell: ``(PassCarry, has_wet)``."""
+    any0, cell0, margin0 = most_unstable(
+        lattice, state.u, state.phi, _p_of(state.p_index, params), gamma
     )
+    k0 = state.p_index
+    c = PassCarry(
+        u_lo=state.u,
+        k_lo=k0,
+        u_hi=state.u,
+        hi=jnp.where(any0, k0, -1).astype(k0.dtype),
+        step=jnp.ones((), k0.dtype),
+        phi=state.phi,
+        any_u=any0,
+        cell=cell0,
+        margin=margin0,
+        flipped=jnp.array(False),
+        info=no_relaxation(),
+        n=jnp.array(0),
+        nge=jnp.array(0, jnp.int64),
+        conv=jnp.array(True),
+        finite=jnp.array(True),
+    )
+    return c, jnp.any(state.phi < 0.5)
+
+
+def passes_go_on(c: PassCarry, active, has_wet, stops: Stops):
+    """Whether the event needs another pass (a search relaxation, or the flip)."""
+    search = (c.hi >= 0) | (has_wet & (c.k_lo < stops.p_max_index))
+    return active & ~c.flipped & c.finite & (c.any_u | search)
+
+
+def pass_problem(c: PassCarry, params: Params, stops: Stops):
+    """The relaxation of the next pass: ``(u0 (N, 2), phi (M,), p, j)``. A search pass
+    (``~c.any_u``) relaxes at the tried grid index ``j`` from the last stable state scaled by
+    ``(p_new/p_old)^(1/nu)``; the flip pass relaxes the flipped state at ``hi``."""
+    searching = ~c.any_u
+    j = jnp.where(c.hi >= 0, (c.k_lo + c.hi) // 2, jnp.minimum(c.k_lo + c.step, stops.p_max_index))
+    p_old, p_new = _p_of(c.k_lo, params), _p_of(jnp.where(searching, j, c.hi), params)
+    scale = jnp.where(p_old > 0, (p_new / jnp.where(p_old > 0, p_old, 1.0)) ** (1 / params.nu), 1.0)
+    flipped_phi = c.phi.at[c.cell].set(1.0 - c.phi[c.cell])
+    u0 = jnp.where(searching, c.u_lo * scale, c.u_hi)
+    return u0, jnp.where(searching, c.phi, flipped_phi), p_new, j
+
+
+def end_pass(lattice, c: PassCarry, u_new, info: RelaxInfo, p_new, j, gamma, growth: int):
+    """The carry after a pass whose relaxation (:func:`pass_problem`) gave ``u_new``, ``info``."""
+    searching = ~c.any_u
+    flipped_phi = c.phi.at[c.cell].set(1.0 - c.phi[c.cell])
+    unstable, cell_j, margin_j = most_unstable(lattice, u_new, c.phi, p_new, gamma)
+    stable = searching & ~unstable
+    found = searching & unstable
+    k_lo = jnp.where(stable, j, c.k_lo)
+    hi = jnp.where(found, j, c.hi)
+    return PassCarry(
+        u_lo=jnp.where(stable, u_new, c.u_lo),
+        k_lo=k_lo,
+        u_hi=jnp.where(found | c.any_u, u_new, c.u_hi),
+        hi=hi,
+        step=jnp.where(stable & (c.hi < 0), c.step * growth, c.step),
+        phi=jnp.where(searching, c.phi, flipped_phi),
+        any_u=c.any_u | (searching & (hi >= 0) & (hi == k_lo + 1)),
+        cell=jnp.where(found, cell_j, c.cell),
+        margin=jnp.where(found, margin_j, c.margin),
+        flipped=c.any_u,
+        info=jax.tree.map(lambda a, b: jnp.where(searching, b, a), info, c.info),
+        n=c.n + searching.astype(c.n.dtype),
+        nge=c.nge + jnp.where(searching, info.grad_evals, 0),
+        conv=c.conv & (c.any_u | info.converged),
+        finite=c.finite & jnp.all(jnp.isfinite(u_new)),
+    )
+
+
+def finish_event(lattice, state: InvasionState, c: PassCarry, gamma, params, stops, has_wet):
+    """The lane's state and :class:`StepRecord` after its last pass (``c``) from ``state``."""
+    active = ~state.done
     flip, phi, any_u, info, finite = c.flipped, c.phi, c.any_u, c.info, c.finite
     n_ps, nge_ps, conv_ps = c.n, c.nge, c.conv
     # After a flip: the relaxed flipped state at hi. Without one: the last stable state, and
     # the record names the candidate there, as it always has.
     u_new = jnp.where(flip, c.u_hi, c.u_lo)
     k = jnp.where(flip, c.hi, c.k_lo)
-    _, cell_end, margin_end = most_unstable(lattice, u_new, phi, p_of(k), gamma)
+    _, cell_end, margin_end = most_unstable(lattice, u_new, phi, _p_of(k, params), gamma)
     cell = jnp.where(flip, c.cell, cell_end)
     margin = jnp.where(flip, c.margin, margin_end)
-    p = p_of(k)
+    p = _p_of(k, params)
     new_val = 1.0 - state.phi[cell]
     n_events = state.n_events + flip.astype(state.n_events.dtype)
     obs: Observables = observables(lattice, phi)
@@ -291,6 +282,45 @@ def advance(
         reason=reason,
     )
     return new_state, record
+
+
+def advance(
+    lattice,
+    options: RelaxOptions,
+    state: InvasionState,
+    gamma,
+    params: Params,
+    stops: Stops,
+    p_search: str = "step",
+):
+    """Advance one lane to its next flip (pure; see the module docstring).
+
+    ``p_search`` (static): ``"step"`` relaxes at every grid pressure up to the first unstable
+    one; ``"bisect"`` tries the grid indices ``k + 1, k + 2, k + 4, ...`` from the last stable
+    one and then bisects between the last stable and the first unstable tried index, relaxing
+    only there (from the last stable state, scaled), so a gap of ``n`` grid steps costs about
+    ``2 log2 n`` relaxations instead of ``n``. Both give the first unstable grid index when
+    the set of unstable cells only grows with ``p`` at fixed ``phi`` (the margins ``s_m =
+    p (1 + tr U_m) - gamma_m`` increase with ``p``, as they do while ``|tr U| << 1``);
+    ``"bisect"`` cannot see an instability that appears and disappears again inside a gap.
+
+    Returns ``(new_state, StepRecord)``. A lane that is already done is returned unchanged.
+    """
+    active = ~state.done
+    growth = _GROWTH[p_search]
+    c0, has_wet = begin_passes(lattice, state, gamma, params)
+
+    # One loop, one relaxation site: each pass either relaxes at a tried grid pressure (P2)
+    # or flips the most unstable cell and relaxes (P3, the last pass), so the solver is traced
+    # and compiled once per step, not twice. With growth 1 every pass tries k_lo + 1: plain
+    # stepping, operation for operation.
+    def body(c: PassCarry):
+        u0, phi_r, p_new, j = pass_problem(c, params, stops)
+        u_new, info = relax_state(lattice, options, u0, phi_r, p_new, params)
+        return end_pass(lattice, c, u_new, info, p_new, j, gamma, growth)
+
+    c = lax.while_loop(lambda c: passes_go_on(c, active, has_wet, stops), body, c0)
+    return finish_event(lattice, state, c, gamma, params, stops, has_wet)
 
 
 SEED_AXIS = "seeds"

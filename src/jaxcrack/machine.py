@@ -1,0 +1,316 @@
+"""Batched lanes without lockstep: one flat loop in which each lane runs its own phase.
+
+Vmapped :func:`~jaxcrack.step.advance` runs every nested ``while_loop`` (the passes of the
+pressure search, the solver's iterations) until its slowest lane is done, so the other lanes
+idle (docs/benchmarks.md, "Vmapped lanes against serial runs": 40-60 % of the lane-work).
+Here one call is one ``while_loop`` of *trips* over a batch of ``B`` lanes. In a trip
+
+1. every lane in the middle of a relaxation takes one iteration of its solver's L-BFGS first
+   stage (:func:`jaxcrack.solvers.first_stage`), vmapped over the lanes, masked for the others;
+2. every lane whose relaxation has ended, or that is at an event boundary, makes its
+   transition on its own (a loop over those lanes, nothing vmapped): it finishes the
+   relaxation (running the solver's later stages where the first did not converge), books
+   the pass (:func:`~jaxcrack.step.end_pass`), and starts the next pass's relaxation or
+   finishes the event (:func:`~jaxcrack.step.finish_event`).
+
+The call returns after the first trip in which some lane finished an event (or when every lane
+is done); the other lanes keep their solver state in :class:`MachineState` and go on from it
+in the next call. So each call gives each lane at most one event, as vmapped ``advance`` does,
+and :class:`~jaxcrack.invasion.Runner` drives both the same way. A lane waits for another only
+inside a trip (the line searches of one iteration are in lockstep).
+
+The passes are those of :func:`~jaxcrack.step.advance`, built from the same functions, and the
+first stage is :func:`~jaxcrack.lbfgs.lbfgs_minimize`'s own iteration, so each lane makes the
+flips its single-lane run makes (equal to rounding: vmapped arithmetic need not round as the
+single-lane program does). A solver without an L-BFGS first stage (``newton``,
+``auto-current``, the library solvers) runs each event of a lane whole in its transition: the
+lanes then take turns inside one compiled program.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from . import precond
+from .contract import RelaxInfo
+from .lbfgs import LBFGSState, lbfgs_info, lbfgs_init, lbfgs_iteration, lbfgs_running
+from .mechanics import free_to_full, full_to_free
+from .options import RelaxOptions
+from .params import Params
+from .relaxation import problem
+from .solvers import descent_value_and_grad, fallback, first_stage, preconditioner_factor
+from .step import (
+    InvasionState,
+    PassCarry,
+    StepRecord,
+    Stops,
+    advance,
+    begin_passes,
+    end_pass,
+    finish_event,
+    pass_problem,
+    passes_go_on,
+)
+
+__all__ = [
+    "Relaxation",
+    "MachineStats",
+    "MachineState",
+    "start",
+    "machine_step",
+    "compiled_machine",
+]
+
+_GROWTH = {"step": 1, "bisect": 2}
+
+
+class Relaxation(NamedTuple):
+    """One lane's relaxation in progress: the first stage's iterate ``it``, its preconditioner
+    ``factor`` (a :class:`~jaxcrack.precond.BlockFactor`, or ``()`` for plain L-BFGS), the
+    relaxed ``phi`` ``(M,)``, the pressure ``p`` and the grid index ``j`` its pass tries."""
+
+    it: LBFGSState
+    factor: Any
+    phi: jax.Array
+    p: jax.Array
+    j: jax.Array
+
+
+class MachineStats(NamedTuple):
+    """Counters since :func:`start` (int64 scalars). trips: trips of the loop; iterating:
+    lane-iterations of first stages; evals: their gradient evaluations; lockstep_evals: ``B``
+    times the most evaluations a lane made in each trip's iteration (what the vmapped trip
+    cost); transitions: lane transitions. ``iterating / (B trips)`` is the lane utilisation."""
+
+    trips: jax.Array
+    iterating: jax.Array
+    evals: jax.Array
+    lockstep_evals: jax.Array
+    transitions: jax.Array
+
+
+class MachineState(NamedTuple):
+    """The lanes between two calls (each leaf has the lane axis ``B`` first, but ``stats``).
+
+    event: each lane at its last event boundary (what results and snapshots read); carry,
+    has_wet: its event in progress; relax: its relaxation in progress; relaxing: whether one
+    is (else the lane is at ``event`` and its next trip starts an event); record: the
+    :class:`~jaxcrack.step.StepRecord` of its last finished event.
+    """
+
+    event: InvasionState
+    carry: PassCarry
+    has_wet: jax.Array
+    relax: Relaxation
+    relaxing: jax.Array
+    record: StepRecord
+    stats: MachineStats
+
+
+def _lane(tree, b):
+    return jax.tree.map(lambda a: a[b], tree)
+
+
+def _set_lane(tree, b, lane):
+    return jax.tree.map(lambda a, x: a.at[b].set(x), tree, lane)
+
+
+def _machine_fns(lattice, options: RelaxOptions, p_search: str):
+    """The per-lane pieces of a trip for this lattice and options."""
+    stage = first_stage(options)
+    growth = _GROWTH[p_search]
+    gtol = options.gtol
+
+    def hinv_of(factor):
+        if stage is None or stage.preconditioner is None:
+            return None
+        return lambda q: precond.apply_inverse(lattice, factor, q)
+
+    def init_relax(u0, phi, p, j, params):
+        x0 = full_to_free(lattice, u0)
+        pb = problem(lattice, phi, p, params)
+        factor = ()
+        if stage is not None and stage.preconditioner is not None:
+            strip = x0 if stage.preconditioner == "strip" else None
+            factor = preconditioner_factor(lattice, p, params, strip)
+        it = lbfgs_init(pb.grad_fn, x0, value_and_grad_fn=descent_value_and_grad(pb, options))
+        return Relaxation(it, factor, pb.phi, p, j)
+
+    def running(r: Relaxation):
+        return lbfgs_running(r.it, gtol, stage.maxiter)
+
+    def iterate(r: Relaxation, params):
+        pb = problem(lattice, r.phi, r.p, params)
+        it = lbfgs_iteration(
+            r.it,
+            pb.grad_fn,
+            descent_value_and_grad(pb, options),
+            hinv=hinv_of(r.factor),
+            armijo_ftol=options.armijo_ftol,
+        )
+        return r._replace(it=it)
+
+    def end_relax(r: Relaxation, params) -> tuple[jax.Array, RelaxInfo]:
+        x, info = r.it.x, lbfgs_info(r.it, gtol)
+        if stage.rest is None:
+            return x, info
+        pb = problem(lattice, r.phi, r.p, params)
+        return fallback(lambda pb, x, opts, previous: (x, info), stage.rest)(pb, x, options)
+
+    return stage, growth, init_relax, running, iterate, end_relax
+
+
+def _idle_record(event: InvasionState, last: StepRecord) -> StepRecord:
+    # A lane that made no event in a call: its last record (progress bars read it), marked as
+    # not flipped, finite, with the lane's status.
+    return last._replace(
+        flipped=jnp.zeros_like(last.flipped),
+        finite=jnp.ones_like(last.finite),
+        done=event.done,
+        reason=event.reason,
+    )
+
+
+def start(lattice, options: RelaxOptions, event: InvasionState, gamma, params: Params,
+          p_search: str = "step") -> MachineState:  # fmt: skip
+    """The machine state of lanes at the event boundaries ``event`` (batched ``(B, ...)``;
+    ``gamma`` ``(B, M)``): every lane starts its next event in the next call."""
+    _, _, init_relax, _, _, _ = _machine_fns(lattice, options, p_search)
+
+    def one(ev, g):
+        c, has_wet = begin_passes(lattice, ev, g, params)
+        relax = init_relax(ev.u, ev.phi, ev.p_index * params.dp, ev.p_index, params)
+        stops = Stops(*(jnp.zeros((), d) for d in (jnp.float64, jnp.float64, jnp.int64, jnp.int64)))
+        _, rec = finish_event(lattice, ev, c, g, params, stops, has_wet)
+        return c, has_wet, relax, rec
+
+    shapes = jax.eval_shape(jax.vmap(one), event, gamma)
+    c, has_wet, relax, rec = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    zero = jnp.zeros((), jnp.int64)
+    return MachineState(
+        event=event,
+        carry=c,
+        has_wet=has_wet,
+        relax=relax,
+        relaxing=jnp.zeros(event.done.shape, bool),
+        record=_idle_record(event, rec),
+        stats=MachineStats(zero, zero, zero, zero, zero),
+    )
+
+
+def machine_step(
+    lattice,
+    options: RelaxOptions,
+    m: MachineState,
+    gamma,
+    params: Params,
+    stops: Stops,
+    p_search: str = "step",
+):
+    """Run the lanes of ``m`` until some lane finishes an event (or all are done): returns
+    ``(m, StepRecord)``, the record batched over lanes with ``flipped`` false for the lanes
+    that made no event in this call. Pure; ``lattice``, ``options``, ``p_search`` static."""
+    stage, growth, init_relax, running, iterate, end_relax = _machine_fns(
+        lattice, options, p_search
+    )
+    B = m.relaxing.shape[0]
+
+    def transition(lane, g):
+        ev, c, has_wet, relax, relaxing, rec = lane
+        if stage is None:  # the whole event at once, as advance makes it
+            new_ev, rec = advance(lattice, options, ev, g, params, stops, p_search)
+            return (new_ev, c, has_wet, relax, jnp.array(False), rec), jnp.array(True)
+
+        def after_relax(_):
+            x, info = end_relax(relax, params)
+            u = free_to_full(lattice, x)
+            return end_pass(lattice, c, u, info, relax.p, relax.j, g, growth), has_wet
+
+        def begin(_):
+            return begin_passes(lattice, ev, g, params)
+
+        c2, wet2 = lax.cond(relaxing, after_relax, begin, None)
+
+        def next_pass(_):
+            u0, phi, p, j = pass_problem(c2, params, stops)
+            r = init_relax(u0, phi, p, j, params)
+            return (ev, c2, wet2, r, jnp.array(True), rec), jnp.array(False)
+
+        def finish(_):
+            new_ev, new_rec = finish_event(lattice, ev, c2, g, params, stops, wet2)
+            return (new_ev, c2, wet2, relax, jnp.array(False), new_rec), jnp.array(True)
+
+        return lax.cond(passes_go_on(c2, ~ev.done, wet2, stops), next_pass, finish, None)
+
+    def trip(loop):
+        m, fresh = loop
+        relax, stats = m.relax, m.stats
+        # 1. one first-stage iteration of every lane in a relaxation
+        if stage is not None:
+            go = m.relaxing & jax.vmap(running)(relax)
+
+            def iterate_all(relax):
+                new = jax.vmap(iterate, in_axes=(0, None))(relax, params)
+                keep = lambda a, b: jnp.where(go.reshape(go.shape + (1,) * (a.ndim - 1)), b, a)  # noqa: E731
+                return jax.tree.map(keep, relax, new)
+
+            relax = lax.cond(jnp.any(go), iterate_all, lambda r: r, relax)
+            nev = jnp.where(go, relax.it.nge - m.relax.it.nge, 0)
+            stats = stats._replace(
+                iterating=stats.iterating + jnp.sum(go),
+                evals=stats.evals + jnp.sum(nev),
+                lockstep_evals=stats.lockstep_evals + B * jnp.max(nev),
+            )
+            need = ~m.event.done & ~(m.relaxing & jax.vmap(running)(relax))
+        else:
+            need = ~m.event.done
+        need = need & ~fresh
+        # 2. each lane that needs one makes its transition on its own
+        lanes = (m.event, m.carry, m.has_wet, relax, m.relaxing, m.record)
+
+        def one(b, c):
+            lanes, fresh = c
+
+            def go(c):
+                lanes, fresh = c
+                lane, done = transition(_lane(lanes, b), gamma[b])
+                return _set_lane(lanes, b, lane), fresh.at[b].set(done)
+
+            return lax.cond(need[b], go, lambda c: c, (lanes, fresh))
+
+        lanes, fresh = lax.fori_loop(0, B, one, (lanes, fresh))
+        ev, carry, has_wet, relax, relaxing, record = lanes
+        stats = stats._replace(trips=stats.trips + 1, transitions=stats.transitions + jnp.sum(need))
+        return m._replace(
+            event=ev,
+            carry=carry,
+            has_wet=has_wet,
+            relax=relax,
+            relaxing=relaxing,
+            record=record,
+            stats=stats,
+        ), fresh
+
+    def more(loop):
+        m, fresh = loop
+        return ~jnp.any(fresh) & jnp.any(~m.event.done)
+
+    m, fresh = lax.while_loop(more, trip, (m, jnp.zeros((B,), bool)))
+    idle = _idle_record(m.event, m.record)
+    out = jax.tree.map(lambda a, b: jnp.where(fresh, a, b), m.record, idle)
+    return m, out
+
+
+@functools.cache
+def compiled_machine(lattice, options: RelaxOptions, p_search: str = "step"):
+    """``(start, step)`` jitted for one lattice, options and ``p_search`` (cached):
+    ``start(event, gamma, params) -> MachineState`` and
+    ``step(m, gamma, params, stops) -> (m, StepRecord)`` (:func:`machine_step`)."""
+    start_fn = jax.jit(functools.partial(start, lattice, options, p_search=p_search))
+    step_fn = jax.jit(functools.partial(machine_step, lattice, options, p_search=p_search))
+    return start_fn, step_fn
