@@ -12,6 +12,8 @@ loop runs for its slowest lane. So::
 an upper bound (the bound ignores that the passes inside a call are also in lockstep); it is
 device independent. (c) ``simulate_batch(..., lanes="threads")``: each lane a single-lane
 run on one of ``--workers`` host threads (default: the CPU cores); no lane waits for another.
+(d) ``lanes="machine"``: the per-lane state machine, whose utilisation is measured (see
+:func:`machine`), and whose flips are compared lane by lane with the serial runs.
 Reported: events/s of each, their ratios to serial, the bound, for each p_search.
 
     python scripts/bench_lanes.py                    # 24x24, 8 seeds, 40 events, IP-like
@@ -55,10 +57,43 @@ def batched(lat, gammas, prm, opts):
 
 
 def serial(lat, gammas, prm, opts):
-    n, t = 0, time.perf_counter()
+    out, t = [], time.perf_counter()
     for g in gammas:
-        n += _one(lat, g, prm, opts)
-    return n, time.perf_counter() - t
+        out.append(_one(lat, g, prm, opts))
+    return out, time.perf_counter() - t
+
+
+def machine(lat, gammas, prm, opts):
+    """``simulate_batch(..., lanes="machine")`` stepped call by call (:mod:`jaxcrack.machine`):
+    one compiled program, each lane in its own phase. Its utilisation is measured, not bounded:
+    lane-iterations of the solvers' first stages over ``B`` times the trips of the loop, and
+    the gradient evaluations of those iterations over what the lockstep line searches cost
+    (``B`` times the most evaluations a lane made in each trip)."""
+    r = jc.Runner(lat, gammas, prm, options=opts, batched=True, machine=True)
+    t = time.perf_counter()
+    while not r.finished:
+        r.step()
+    wall = time.perf_counter() - t
+    st = jax.device_get(r.state.stats)
+    B = len(gammas)
+    util = dict(
+        trips=int(st.trips),
+        lane_utilisation=round(int(st.iterating) / max(B * int(st.trips), 1), 3),
+        eval_utilisation=round(int(st.evals) / max(int(st.lockstep_evals), 1), 3),
+        transitions=int(st.transitions),
+    )
+    return r.results(), wall, util
+
+
+def same_flips(a, b):
+    """Whether two results made the same flips (cell, new value and grid index of each), and
+    the largest margin difference."""
+    ea, eb = a.events, b.events
+    same = a.n_events == b.n_events and all(
+        np.array_equal(getattr(ea, k), getattr(eb, k)) for k in ("cell", "dry", "p_index")
+    )
+    dm = float(np.max(np.abs(ea.margin - eb.margin))) if same and a.n_events else None
+    return same, dm
 
 
 def threaded(lat, gammas, prm, opts, workers):
@@ -76,7 +111,7 @@ def _one(lat, g, prm, opts):
     r = jc.Runner(lat, g, prm, options=opts)
     while not r.finished:
         r.step()
-    return r.results()[0].n_events
+    return r.results()[0]
 
 
 def main(argv=None):
@@ -87,7 +122,9 @@ def main(argv=None):
     ap.add_argument("--case", default="ip", choices=sorted(CASES))
     ap.add_argument("--solver", default="auto", choices=jc.SOLVERS)
     ap.add_argument("--out", type=Path, default=Path("docs/benchmarks/lanes.json"))
-    ap.add_argument("--modes", default="vmap,serial,threads", help="which of vmap,serial,threads")
+    ap.add_argument(
+        "--modes", default="vmap,serial,threads,machine", help="of vmap,serial,threads,machine"
+    )
     ap.add_argument("--workers", type=int, default=None, help="threads (default: CPU cores)")
     ap.add_argument("--p-search", nargs="+", default=list(jc.P_SEARCHES), choices=jc.P_SEARCHES)
     a = ap.parse_args(argv)
@@ -104,7 +141,8 @@ def main(argv=None):
         _one(lat, gammas[0], prm, warm)
         row = dict(p_search=ps)
         # serial first: it is the reference of the other two
-        ns, ws = serial(lat, gammas, prm, opts)
+        ref, ws = serial(lat, gammas, prm, opts)
+        ns = sum(x.n_events for x in ref)
         row.update(serial_events=ns, serial_wall_s=round(ws, 2),
                    serial_events_per_s=round(ns / ws, 2))  # fmt: skip
         if "vmap" in modes:
@@ -119,6 +157,17 @@ def main(argv=None):
             row.update(threads_workers=workers, threads_events=nt, threads_wall_s=round(wt, 2),
                        threads_events_per_s=round(nt / wt, 2),
                        threads_over_serial=round((nt / wt) / (ns / ws), 3))  # fmt: skip
+        if "machine" in modes:
+            machine(lat, gammas, prm, warm)
+            res, wm, util = machine(lat, gammas, prm, opts)
+            nm = sum(x.n_events for x in res)
+            cmp = [same_flips(x, y) for x, y in zip(res, ref, strict=True)]
+            dms = [d for _, d in cmp if d is not None]
+            row.update(machine_events=nm, machine_wall_s=round(wm, 2),
+                       machine_events_per_s=round(nm / wm, 2),
+                       machine_over_serial=round((nm / wm) / (ns / ws), 3), **util,
+                       machine_same_flips=sum(s for s, _ in cmp),
+                       machine_max_margin_diff=max(dms) if dms else None)  # fmt: skip
         rows.append(row)
         print(json.dumps(row), flush=True)
     meta = dict(case=a.case, solver=a.solver, n=a.n, seeds=a.seeds, events=a.events,

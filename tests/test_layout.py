@@ -20,7 +20,7 @@ LAYERS = [
     # the registry, implicit differentiation, relax
     ["solvers", "implicit", "relaxation"],
     # the jitted step, results, initial conditions
-    ["step", "results", "initial", "lanes"],
+    ["step", "results", "initial", "lanes", "machine"],
     # the driver and the sensitivities
     ["invasion", "sensitivity"],
     # files, run directories, run loop, figures, observed runs and their calibration

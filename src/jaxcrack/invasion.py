@@ -28,7 +28,7 @@ from .initial import check_initial_phi, start_index
 from .lanes import cpu_cores, run_to_end
 from .lattice import TriangularLattice, check_run_memory
 from .machine import compiled_machine
-from .options import RelaxOptions, RunOptions
+from .options import RelaxOptions, RunOptions, relax_options_of, run_options_of
 from .params import Params
 from .results import ResumePoint, SimulationResult, Snapshot, make_result, versions
 from .schema import COLUMNS, STOP_REASONS
@@ -100,33 +100,6 @@ def validate_model(lattice, params) -> None:
             )
 
 
-def _run_options(options, run_kwargs) -> RunOptions:
-    if options is None:
-        return RunOptions(**run_kwargs)
-    if not isinstance(options, RunOptions):
-        raise ValueError(f"options must be a RunOptions, got {type(options).__name__}")
-    if run_kwargs:
-        raise ValueError(
-            f"pass either options or the run keywords, not both (got {sorted(run_kwargs)})"
-        )
-    return options
-
-
-def _relax_options(opts: RunOptions, given) -> RelaxOptions:
-    if given is None:
-        return opts.relax
-    if not isinstance(given, RelaxOptions):
-        raise ValueError(f"relax_options must be a RelaxOptions, got {type(given).__name__}")
-    same = (given.solver, given.gtol, given.maxiter) == (opts.solver, opts.gtol, opts.maxiter)
-    if not same:
-        raise ValueError(
-            "relax_options must have the run's solver, gtol and maxiter "
-            f"({opts.solver!r}, {opts.gtol!r}, {opts.maxiter!r}), got "
-            f"({given.solver!r}, {given.gtol!r}, {given.maxiter!r})"
-        )
-    return given
-
-
 class Runner:
     """The step-by-step driver behind :func:`simulate` and :func:`simulate_batch`.
 
@@ -166,8 +139,8 @@ class Runner:
             raise ValueError("machine=True runs batched lanes: pass batched=True")
         if machine and shard:
             raise ValueError("machine=True runs on one device: shard=True is for vmapped lanes")
-        opts = _run_options(options, run_kwargs)
-        relax_options = _relax_options(opts, relax_options)
+        opts = run_options_of(options, run_kwargs)
+        relax_options = relax_options_of(opts, relax_options)
         if isinstance(lattice, TriangularLattice):
             gamma = check_gamma(gamma, lattice, batched=batched)
             initial_phi = check_initial_phi(

@@ -22,6 +22,8 @@ __all__ = [
     "lbfgs_init",
     "lbfgs_running",
     "lbfgs_iteration",
+    "lbfgs_direction",
+    "lbfgs_update",
     "lbfgs_info",
     "lbfgs_minimize",
     "two_loop",
@@ -179,11 +181,23 @@ def lbfgs_iteration(
     hinv=None,
     armijo_ftol: float = 0.0,
 ) -> LBFGSState:
-    """One iteration of :func:`lbfgs_minimize` (direction, line search, history update)."""
-    vg_fn = value_and_grad_fn
+    """One iteration of :func:`lbfgs_minimize` (direction, line search, history update):
+    :func:`lbfgs_direction`, then :func:`lbfgs_update`."""
+    d, fresh = lbfgs_direction(s, memory, first_step, hinv)
+    return lbfgs_update(s, d, fresh, grad_fn, value_and_grad_fn, memory=memory,
+                        armijo_ftol=armijo_ftol)  # fmt: skip
+
+
+def lbfgs_direction(s: LBFGSState, memory: int = MEMORY, first_step: float = 1e-3, hinv=None,
+                    steepest_if=None):  # fmt: skip
+    """The search direction from ``s`` and whether it is a fresh (steepest-descent) one:
+    ``(d (n,), fresh)``. ``steepest_if(bad, steepest, d, g)`` picks the preconditioned
+    steepest descent where the quasi-Newton direction does not descend (default
+    ``lax.cond``, which skips the extra preconditioner solve otherwise; a caller that vmaps
+    this function passes a choice made once for the whole batch)."""
     # With no stored pairs the two-loop recursion already returns the preconditioned
     # steepest-descent direction; it is recomputed only if the quasi-Newton direction is not
-    # a descent direction (rare; lax.cond skips the extra preconditioner solve otherwise).
+    # a descent direction (rare).
     d = two_loop(s.g, s.S, s.Y, s.rho, s.count, memory, hinv)
     dphi0 = jnp.vdot(s.g, d)
     gn = inf_norm(s.g)
@@ -197,25 +211,54 @@ def lbfgs_iteration(
     if hinv is None:
         d = jnp.where(fresh, steepest(s.g), d)
     else:
-        d = lax.cond(~(dphi0 < 0) | ~jnp.isfinite(dphi0), steepest, lambda g: d, s.g)
+        bad = ~(dphi0 < 0) | ~jnp.isfinite(dphi0)
+        if steepest_if is None:
+            d = lax.cond(bad, steepest, lambda g: d, s.g)
+        else:
+            d = steepest_if(bad, steepest, d, s.g)
+    return d, fresh
+
+
+def lbfgs_update(
+    s: LBFGSState,
+    d,
+    fresh,
+    grad_fn,
+    value_and_grad_fn=None,
+    *,
+    memory: int = MEMORY,
+    armijo_ftol: float = 0.0,
+    active=True,
+) -> LBFGSState:
+    """The line search along ``d`` from ``s`` and the history update. Where ``active`` is
+    false the iterate is returned as it is (the history rows are not copied)."""
+    vg_fn = value_and_grad_fn
+    # ``active is True`` (a plain single-lane iteration) traces exactly the unmasked update.
+    if active is True:
+        mask = lambda x: x  # noqa: E731
+        keep = lambda new, old: new  # noqa: E731
+    else:
+        mask = lambda x: active & x  # noqa: E731
+        keep = lambda new, old: jnp.where(active, new, old)  # noqa: E731
     dphi0 = jnp.vdot(s.g, d)
     a, f_new, g_new, nev, ok = wolfe_line_search(
-        vg_fn, grad_fn, s.x, d, dphi0, jnp.ones((), s.x.dtype), s.f, ftol=armijo_ftol
-    )
+        vg_fn, grad_fn, s.x, d, dphi0, jnp.ones((), s.x.dtype), s.f, ftol=armijo_ftol,
+        active=active,
+    )  # fmt: skip
     step = a * d
     y = g_new - s.g
     sy = jnp.vdot(step, y)
-    good = ok & (sy > 1e-14 * jnp.sqrt(jnp.vdot(step, step) * jnp.vdot(y, y)))
+    good = mask(ok & (sy > 1e-14 * jnp.sqrt(jnp.vdot(step, step) * jnp.vdot(y, y))))
     slot = s.count % memory
     # Only one history row changes; a pair with rho = 0 is ignored by the recursion, so a
     # reset clears rho and the counter instead of copying the whole (m, n) history.
     S = s.S.at[slot].set(jnp.where(good, step, s.S[slot]))
     Y = s.Y.at[slot].set(jnp.where(good, y, s.Y[slot]))
     rho = s.rho.at[slot].set(jnp.where(good, 1.0 / jnp.where(sy != 0, sy, 1.0), s.rho[slot]))
-    moved = a > 0
+    moved = mask(a > 0)
     # A failed search from a fresh (steepest-descent) start cannot make progress: stop and
     # report non-convergence rather than spin until maxiter.
-    reset = ~ok
+    reset = mask(~ok)
     count = jnp.where(good, s.count + 1, jnp.where(reset, 0, s.count))
     rho = jnp.where(reset, jnp.zeros_like(rho), rho)
     return LBFGSState(
@@ -226,10 +269,10 @@ def lbfgs_iteration(
         Y=Y,
         rho=rho,
         count=count,
-        it=s.it + 1,
-        nge=s.nge + nev,
-        stalled=~moved & fresh,
-        short=jnp.where(a < CRAWL_STEP, s.short + 1, 0),
+        it=keep(s.it + 1, s.it),
+        nge=keep(s.nge + nev, s.nge),
+        stalled=keep(~moved & fresh, s.stalled),
+        short=keep(jnp.where(a < CRAWL_STEP, s.short + 1, 0), s.short),
     )
 
 

@@ -58,7 +58,9 @@ def derivative_line_search(grad_fn, x, d, dphi0, a0, c2=0.9, max_evals=30):
     return a, g, n, ok
 
 
-def wolfe_line_search(vg_fn, grad_fn, x, d, dphi0, a0, f0, c2=0.9, max_evals=30, ftol=0.0):
+def wolfe_line_search(
+    vg_fn, grad_fn, x, d, dphi0, a0, f0, c2=0.9, max_evals=30, ftol=0.0, active=True
+):
     """The strong-Wolfe search of :func:`derivative_line_search`, with (given
     ``vg_fn: x -> (J, g)`` and ``f0 = J(x)``) the sufficient-decrease test
 
@@ -72,6 +74,8 @@ def wolfe_line_search(vg_fn, grad_fn, x, d, dphi0, a0, f0, c2=0.9, max_evals=30,
     ``max|grad|`` growing to 30-40. ``vg_fn = None`` gives the derivative-only search.
 
     Returns ``(a, J(x + a d) (f0 or 0 without vg_fn), g(x + a d), evaluations, success)``.
+    Where ``active`` is false the search evaluates nothing (a vmapped caller's idle lanes,
+    which would otherwise hold the batch's loop for as long as their own stale search runs).
     """
     inf = jnp.array(jnp.inf, dtype=x.dtype)
     zero = jnp.zeros((), x.dtype)
@@ -88,7 +92,7 @@ def wolfe_line_search(vg_fn, grad_fn, x, d, dphi0, a0, f0, c2=0.9, max_evals=30,
         g_acc=jnp.zeros_like(x),
         f_acc=f0,
         a_acc=zero,
-        done=jnp.array(False),
+        done=jnp.array(False) if active is True else ~active,
         n=jnp.array(0),
     )
 

@@ -38,7 +38,14 @@ from jax import lax
 
 from . import precond
 from .contract import RelaxInfo
-from .lbfgs import LBFGSState, lbfgs_info, lbfgs_init, lbfgs_iteration, lbfgs_running
+from .lbfgs import (
+    LBFGSState,
+    lbfgs_direction,
+    lbfgs_info,
+    lbfgs_init,
+    lbfgs_running,
+    lbfgs_update,
+)
 from .mechanics import free_to_full, full_to_free
 from .options import RelaxOptions
 from .params import Params
@@ -144,16 +151,42 @@ def _machine_fns(lattice, options: RelaxOptions, p_search: str):
     def running(r: Relaxation):
         return lbfgs_running(r.it, gtol, stage.maxiter)
 
-    def iterate(r: Relaxation, params):
-        pb = problem(lattice, r.phi, r.p, params)
-        it = lbfgs_iteration(
-            r.it,
-            pb.grad_fn,
-            descent_value_and_grad(pb, options),
-            hinv=hinv_of(r.factor),
-            armijo_ftol=options.armijo_ftol,
-        )
-        return r._replace(it=it)
+    def iterate(relax: Relaxation, go, params):
+        """One first-stage iteration of the lanes ``go`` of the batch ``relax``: the
+        iteration of :func:`~jaxcrack.lbfgs.lbfgs_minimize`, with its fall-back to steepest
+        descent decided once for the batch (vmapped, ``lax.cond`` would pay the extra
+        preconditioner solve on every lane, every iteration) and the idle lanes masked in the
+        update (so their histories are not copied)."""
+
+        def direction(r):
+            hinv = hinv_of(r.factor)
+            return lbfgs_direction(r.it, hinv=hinv, steepest_if=lambda bad, st, d, g: d)
+
+        d, fresh = jax.vmap(direction)(relax)
+        if stage.preconditioner is not None:
+            dphi0 = jnp.sum(relax.it.g * d, axis=1)
+            bad = go & (~(dphi0 < 0) | ~jnp.isfinite(dphi0))
+
+            def steepest(d):
+                sd = jax.vmap(lambda r: -hinv_of(r.factor)(r.it.g))(relax)
+                return jnp.where(bad[:, None], sd, d)
+
+            d = lax.cond(jnp.any(bad), steepest, lambda d: d, d)
+
+        def update(r, d, fresh, active):
+            pb = problem(lattice, r.phi, r.p, params)
+            it = lbfgs_update(
+                r.it,
+                d,
+                fresh,
+                pb.grad_fn,
+                descent_value_and_grad(pb, options),
+                armijo_ftol=options.armijo_ftol,
+                active=active,
+            )
+            return r._replace(it=it)
+
+        return jax.vmap(update)(relax, d, fresh, go)
 
     def end_relax(r: Relaxation, params) -> tuple[jax.Array, RelaxInfo]:
         x, info = r.it.x, lbfgs_info(r.it, gtol)
@@ -254,12 +287,7 @@ def machine_step(
         if stage is not None:
             go = m.relaxing & jax.vmap(running)(relax)
 
-            def iterate_all(relax):
-                new = jax.vmap(iterate, in_axes=(0, None))(relax, params)
-                keep = lambda a, b: jnp.where(go.reshape(go.shape + (1,) * (a.ndim - 1)), b, a)  # noqa: E731
-                return jax.tree.map(keep, relax, new)
-
-            relax = lax.cond(jnp.any(go), iterate_all, lambda r: r, relax)
+            relax = lax.cond(jnp.any(go), lambda r: iterate(r, go, params), lambda r: r, relax)
             nev = jnp.where(go, relax.it.nge - m.relax.it.nge, 0)
             stats = stats._replace(
                 iterating=stats.iterating + jnp.sum(go),
@@ -276,14 +304,19 @@ def machine_step(
         def one(b, c):
             lanes, fresh = c
 
-            def go(c):
+            def move(c):
                 lanes, fresh = c
-                lane, done = transition(_lane(lanes, b), gamma[b])
-                return _set_lane(lanes, b, lane), fresh.at[b].set(done)
+                lane, finished = transition(_lane(lanes, b), gamma[b])
+                return _set_lane(lanes, b, lane), fresh.at[b].set(finished)
 
-            return lax.cond(need[b], go, lambda c: c, (lanes, fresh))
+            return lax.cond(need[b], move, lambda c: c, (lanes, fresh))
 
-        lanes, fresh = lax.fori_loop(0, B, one, (lanes, fresh))
+        lanes, fresh = lax.cond(
+            jnp.any(need),
+            lambda c: lax.fori_loop(0, B, one, c),
+            lambda c: c,
+            (lanes, fresh),
+        )
         ev, carry, has_wet, relax, relaxing, record = lanes
         stats = stats._replace(trips=stats.trips + 1, transitions=stats.transitions + jnp.sum(need))
         return m._replace(

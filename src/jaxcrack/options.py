@@ -31,6 +31,8 @@ __all__ = [
     "DEFAULT_MAXITER",
     "RelaxOptions",
     "RunOptions",
+    "run_options_of",
+    "relax_options_of",
     "RUN_OPTION_NAMES",
     "ON_NONCONVERGENCE",
     "STARTS",
@@ -243,3 +245,33 @@ def restored_options(d: dict) -> dict:
     """``d`` with the options of :data:`OMITTED_AT_DEFAULT` it lacks at their defaults (the
     inverse of :func:`stored_options`)."""
     return {**OMITTED_AT_DEFAULT, **d}
+
+
+def run_options_of(options, run_kwargs) -> RunOptions:
+    """The :class:`RunOptions` of a call given either ``options`` or the run keywords."""
+    if options is None:
+        return RunOptions(**run_kwargs)
+    if not isinstance(options, RunOptions):
+        raise ValueError(f"options must be a RunOptions, got {type(options).__name__}")
+    if run_kwargs:
+        raise ValueError(
+            f"pass either options or the run keywords, not both (got {sorted(run_kwargs)})"
+        )
+    return options
+
+
+def relax_options_of(opts: RunOptions, given) -> RelaxOptions:
+    """The :class:`RelaxOptions` of a run: ``given``, checked against the run's solver, gtol
+    and maxiter, or the run's own."""
+    if given is None:
+        return opts.relax
+    if not isinstance(given, RelaxOptions):
+        raise ValueError(f"relax_options must be a RelaxOptions, got {type(given).__name__}")
+    same = (given.solver, given.gtol, given.maxiter) == (opts.solver, opts.gtol, opts.maxiter)
+    if not same:
+        raise ValueError(
+            "relax_options must have the run's solver, gtol and maxiter "
+            f"({opts.solver!r}, {opts.gtol!r}, {opts.maxiter!r}), got "
+            f"({given.solver!r}, {given.gtol!r}, {given.maxiter!r})"
+        )
+    return given
