@@ -79,6 +79,7 @@ def machine(lat, gammas, prm, opts):
     util = dict(
         trips=int(st.trips),
         lane_utilisation=round(int(st.iterating) / max(B * int(st.trips), 1), 3),
+        live_lane_utilisation=round(int(st.iterating) / max(int(st.live), 1), 3),
         eval_utilisation=round(int(st.evals) / max(int(st.lockstep_evals), 1), 3),
         transitions=int(st.transitions),
     )

@@ -89,12 +89,15 @@ class Relaxation(NamedTuple):
 
 
 class MachineStats(NamedTuple):
-    """Counters since :func:`start` (int64 scalars). trips: trips of the loop; iterating:
-    lane-iterations of first stages; evals: their gradient evaluations; lockstep_evals: ``B``
-    times the most evaluations a lane made in each trip's iteration (what the vmapped trip
-    cost); transitions: lane transitions. ``iterating / (B trips)`` is the lane utilisation."""
+    """Counters since :func:`start` (int64 scalars). trips: trips of the loop; live: the
+    lanes not yet done, summed over trips; iterating: lane-iterations of first stages; evals:
+    their gradient evaluations; lockstep_evals: ``B`` times the most evaluations a lane made
+    in each trip's iteration (what the vmapped trip cost); transitions: lane transitions.
+    ``iterating / (B trips)`` is the lane utilisation, ``iterating / live`` the same without
+    the lanes that have finished their runs (the tail of a batch)."""
 
     trips: jax.Array
+    live: jax.Array
     iterating: jax.Array
     evals: jax.Array
     lockstep_evals: jax.Array
@@ -232,7 +235,7 @@ def start(lattice, options: RelaxOptions, event: InvasionState, gamma, params: P
         relax=relax,
         relaxing=jnp.zeros(event.done.shape, bool),
         record=_idle_record(event, rec),
-        stats=MachineStats(zero, zero, zero, zero, zero),
+        stats=MachineStats(zero, zero, zero, zero, zero, zero),
     )
 
 
@@ -318,7 +321,11 @@ def machine_step(
             (lanes, fresh),
         )
         ev, carry, has_wet, relax, relaxing, record = lanes
-        stats = stats._replace(trips=stats.trips + 1, transitions=stats.transitions + jnp.sum(need))
+        stats = stats._replace(
+            trips=stats.trips + 1,
+            live=stats.live + jnp.sum(~m.event.done),
+            transitions=stats.transitions + jnp.sum(need),
+        )
         return m._replace(
             event=ev,
             carry=carry,
