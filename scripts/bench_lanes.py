@@ -66,9 +66,9 @@ def serial(lat, gammas, prm, opts):
 def machine(lat, gammas, prm, opts):
     """``simulate_batch(..., lanes="machine")`` stepped call by call (:mod:`jaxcrack.machine`):
     one compiled program, each lane in its own phase. Its utilisation is measured, not bounded:
-    lane-iterations of the solvers' first stages over ``B`` times the trips of the loop, and
-    the gradient evaluations of those iterations over what the lockstep line searches cost
-    (``B`` times the most evaluations a lane made in each trip)."""
+    the lane-evaluations of the solvers' first stages (one per lane and trip at most) over
+    ``B`` times the trips of the loop, also counted over the live lanes only (without the
+    batch's tail), and over the trips that evaluated."""
     r = jc.Runner(lat, gammas, prm, options=opts, batched=True, machine=True)
     t = time.perf_counter()
     while not r.finished:
@@ -78,8 +78,8 @@ def machine(lat, gammas, prm, opts):
     B = len(gammas)
     util = dict(
         trips=int(st.trips),
-        lane_utilisation=round(int(st.iterating) / max(B * int(st.trips), 1), 3),
-        live_lane_utilisation=round(int(st.iterating) / max(int(st.live), 1), 3),
+        lane_utilisation=round(int(st.evals) / max(B * int(st.trips), 1), 3),
+        live_lane_utilisation=round(int(st.evals) / max(int(st.live), 1), 3),
         eval_utilisation=round(int(st.evals) / max(int(st.lockstep_evals), 1), 3),
         transitions=int(st.transitions),
     )

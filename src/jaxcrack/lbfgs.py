@@ -24,6 +24,7 @@ __all__ = [
     "lbfgs_iteration",
     "lbfgs_direction",
     "lbfgs_update",
+    "lbfgs_accept",
     "lbfgs_info",
     "lbfgs_minimize",
     "two_loop",
@@ -233,6 +234,20 @@ def lbfgs_update(
     """The line search along ``d`` from ``s`` and the history update. Where ``active`` is
     false the iterate is returned as it is (the history rows are not copied)."""
     vg_fn = value_and_grad_fn
+    dphi0 = jnp.vdot(s.g, d)
+    search = wolfe_line_search(
+        vg_fn, grad_fn, s.x, d, dphi0, jnp.ones((), s.x.dtype), s.f, ftol=armijo_ftol,
+        active=active,
+    )  # fmt: skip
+    return lbfgs_accept(s, d, fresh, search, memory=memory, active=active)
+
+
+def lbfgs_accept(s: LBFGSState, d, fresh, search, *, memory: int = MEMORY, active=True):
+    """The iterate after the line search along ``d``: ``search`` is its
+    ``(a, J, g, evaluations, success)`` (:func:`~jaxcrack.linesearch.wolfe_result`); the
+    step is taken where it moved, and the curvature pair stored where it is a good one.
+    Where ``active`` is false the iterate is returned as it is."""
+    a, f_new, g_new, nev, ok = search
     # ``active is True`` (a plain single-lane iteration) traces exactly the unmasked update.
     if active is True:
         mask = lambda x: x  # noqa: E731
@@ -240,11 +255,6 @@ def lbfgs_update(
     else:
         mask = lambda x: active & x  # noqa: E731
         keep = lambda new, old: jnp.where(active, new, old)  # noqa: E731
-    dphi0 = jnp.vdot(s.g, d)
-    a, f_new, g_new, nev, ok = wolfe_line_search(
-        vg_fn, grad_fn, s.x, d, dphi0, jnp.ones((), s.x.dtype), s.f, ftol=armijo_ftol,
-        active=active,
-    )  # fmt: skip
     step = a * d
     y = g_new - s.g
     sy = jnp.vdot(step, y)

@@ -20,6 +20,10 @@ __all__ = [
     "LineSearchState",
     "derivative_line_search",
     "wolfe_line_search",
+    "wolfe_init",
+    "wolfe_running",
+    "wolfe_evaluate",
+    "wolfe_result",
 ]
 
 
@@ -77,11 +81,22 @@ def wolfe_line_search(
     Where ``active`` is false the search evaluates nothing (a vmapped caller's idle lanes,
     which would otherwise hold the batch's loop for as long as their own stale search runs).
     """
+    init = wolfe_init(x, dphi0, a0, f0, active)
+    s = lax.while_loop(
+        lambda s: wolfe_running(s, max_evals),
+        lambda s: wolfe_evaluate(s, vg_fn, grad_fn, x, d, dphi0, f0, c2, ftol),
+        init,
+    )
+    return wolfe_result(s)
+
+
+def wolfe_init(x, dphi0, a0, f0, active=True) -> LineSearchState:
+    """The state of :func:`wolfe_line_search` before its first evaluation (``f0`` ``None``
+    without function values)."""
     inf = jnp.array(jnp.inf, dtype=x.dtype)
     zero = jnp.zeros((), x.dtype)
     f0 = zero if f0 is None else f0
-    slack = ftol * (1.0 + jnp.abs(f0))
-    init = LineSearchState(
+    return LineSearchState(
         a=a0,
         a_lo=zero,
         d_lo=dphi0,
@@ -96,65 +111,75 @@ def wolfe_line_search(
         n=jnp.array(0),
     )
 
-    def cond(s):
-        return (~s.done) & (s.n < max_evals)
 
-    def body(s):
-        if vg_fn is None:
-            g = grad_fn(x + s.a * d)
-            f = zero
-            armijo = jnp.array(True)
-        else:
-            f, g = vg_fn(x + s.a * d)
-            armijo = f <= f0 + ARMIJO_C1 * s.a * dphi0 + slack
-        dphi = jnp.vdot(g, d)
-        ok = armijo & (jnp.abs(dphi) <= c2 * jnp.abs(dphi0))
-        descending = armijo & (dphi < 0)
-        a_lo = jnp.where(~ok & descending, s.a, s.a_lo)
-        d_lo = jnp.where(~ok & descending, dphi, s.d_lo)
-        g_lo = jnp.where(~ok & descending, g, s.g_lo)
-        f_lo = jnp.where(~ok & descending, f, s.f_lo)
-        a_hi = jnp.where(~ok & ~descending, s.a, s.a_hi)
-        # Past a barrier phi' can be negative again; the secant then needs a positive slope at
-        # a_hi, and |phi'(0)| stands in for it (as for a non-finite gradient below).
-        d_hi = jnp.where(~ok & ~descending, jnp.where(armijo, dphi, jnp.abs(dphi0)), s.d_hi)
-        bracketed = jnp.isfinite(a_hi)
-        width = a_hi - a_lo
-        secant = a_lo - d_lo * width / jnp.where(d_hi != d_lo, d_hi - d_lo, 1.0)
-        secant = jnp.clip(secant, a_lo + 0.1 * width, a_hi - 0.1 * width)
-        # After an Armijo failure, the minimiser of the quadratic through (a_lo, phi, phi') and
-        # (a, phi), kept in [1%, 50%] of the way from a_lo: a rise of J~ by far more than the
-        # predicted decrease cuts the step by up to 100x at once, where the secant on the
-        # stand-in slope only halves it. On the first S3 event at 24x24 this cut plbfgs from
-        # 31414 to 11005 evaluations (13134 without the Armijo test).
-        h = s.a - s.a_lo
-        curv = f - s.f_lo - s.d_lo * h
-        quad = s.a_lo - s.d_lo * h**2 / (2.0 * jnp.where(curv > 0, curv, 1.0))
-        quad = jnp.where(curv > 0, quad, s.a_lo + 0.5 * h)
-        quad = jnp.clip(quad, s.a_lo + 0.01 * h, s.a_lo + 0.5 * h)
-        nxt = jnp.where(bracketed, jnp.where(armijo, secant, quad), 4.0 * s.a)
-        # A non-finite gradient is treated as an overshoot: shrink towards a_lo.
-        finite = jnp.isfinite(dphi) & jnp.isfinite(f)
-        a_hi = jnp.where(finite, a_hi, s.a)
-        d_hi = jnp.where(finite, d_hi, jnp.abs(dphi0))
-        nxt = jnp.where(finite, nxt, 0.5 * (a_lo + s.a))
-        ok = ok & finite
-        return LineSearchState(
-            a=nxt,
-            a_lo=a_lo,
-            d_lo=d_lo,
-            g_lo=g_lo,
-            f_lo=f_lo,
-            a_hi=a_hi,
-            d_hi=d_hi,
-            g_acc=jnp.where(ok, g, s.g_acc),
-            f_acc=jnp.where(ok, f, s.f_acc),
-            a_acc=jnp.where(ok, s.a, s.a_acc),
-            done=ok,
-            n=s.n + 1,
-        )
+def wolfe_running(s: LineSearchState, max_evals=30):
+    """Whether the search takes another evaluation."""
+    return (~s.done) & (s.n < max_evals)
 
-    s = lax.while_loop(cond, body, init)
+
+def wolfe_evaluate(s: LineSearchState, vg_fn, grad_fn, x, d, dphi0, f0, c2=0.9, ftol=0.0):
+    """One evaluation of :func:`wolfe_line_search` at ``x + s.a d`` and the next trial step."""
+    zero = jnp.zeros((), x.dtype)
+    f0 = zero if f0 is None else f0
+    slack = ftol * (1.0 + jnp.abs(f0))
+    if vg_fn is None:
+        g = grad_fn(x + s.a * d)
+        f = zero
+        armijo = jnp.array(True)
+    else:
+        f, g = vg_fn(x + s.a * d)
+        armijo = f <= f0 + ARMIJO_C1 * s.a * dphi0 + slack
+    dphi = jnp.vdot(g, d)
+    ok = armijo & (jnp.abs(dphi) <= c2 * jnp.abs(dphi0))
+    descending = armijo & (dphi < 0)
+    a_lo = jnp.where(~ok & descending, s.a, s.a_lo)
+    d_lo = jnp.where(~ok & descending, dphi, s.d_lo)
+    g_lo = jnp.where(~ok & descending, g, s.g_lo)
+    f_lo = jnp.where(~ok & descending, f, s.f_lo)
+    a_hi = jnp.where(~ok & ~descending, s.a, s.a_hi)
+    # Past a barrier phi' can be negative again; the secant then needs a positive slope at
+    # a_hi, and |phi'(0)| stands in for it (as for a non-finite gradient below).
+    d_hi = jnp.where(~ok & ~descending, jnp.where(armijo, dphi, jnp.abs(dphi0)), s.d_hi)
+    bracketed = jnp.isfinite(a_hi)
+    width = a_hi - a_lo
+    secant = a_lo - d_lo * width / jnp.where(d_hi != d_lo, d_hi - d_lo, 1.0)
+    secant = jnp.clip(secant, a_lo + 0.1 * width, a_hi - 0.1 * width)
+    # After an Armijo failure, the minimiser of the quadratic through (a_lo, phi, phi') and
+    # (a, phi), kept in [1%, 50%] of the way from a_lo: a rise of J~ by far more than the
+    # predicted decrease cuts the step by up to 100x at once, where the secant on the
+    # stand-in slope only halves it. On the first S3 event at 24x24 this cut plbfgs from
+    # 31414 to 11005 evaluations (13134 without the Armijo test).
+    h = s.a - s.a_lo
+    curv = f - s.f_lo - s.d_lo * h
+    quad = s.a_lo - s.d_lo * h**2 / (2.0 * jnp.where(curv > 0, curv, 1.0))
+    quad = jnp.where(curv > 0, quad, s.a_lo + 0.5 * h)
+    quad = jnp.clip(quad, s.a_lo + 0.01 * h, s.a_lo + 0.5 * h)
+    nxt = jnp.where(bracketed, jnp.where(armijo, secant, quad), 4.0 * s.a)
+    # A non-finite gradient is treated as an overshoot: shrink towards a_lo.
+    finite = jnp.isfinite(dphi) & jnp.isfinite(f)
+    a_hi = jnp.where(finite, a_hi, s.a)
+    d_hi = jnp.where(finite, d_hi, jnp.abs(dphi0))
+    nxt = jnp.where(finite, nxt, 0.5 * (a_lo + s.a))
+    ok = ok & finite
+    return LineSearchState(
+        a=nxt,
+        a_lo=a_lo,
+        d_lo=d_lo,
+        g_lo=g_lo,
+        f_lo=f_lo,
+        a_hi=a_hi,
+        d_hi=d_hi,
+        g_acc=jnp.where(ok, g, s.g_acc),
+        f_acc=jnp.where(ok, f, s.f_acc),
+        a_acc=jnp.where(ok, s.a, s.a_acc),
+        done=ok,
+        n=s.n + 1,
+    )
+
+
+def wolfe_result(s: LineSearchState):
+    """``(a, J, g, evaluations, success)`` of a finished search: the accepted point, or (where
+    it failed) the largest step known to lie on the descending side."""
     a = jnp.where(s.done, s.a_acc, s.a_lo)
     f = jnp.where(s.done, s.f_acc, s.f_lo)
     g = jnp.where(s.done, s.g_acc, s.g_lo)

@@ -40,11 +40,18 @@ from . import precond
 from .contract import RelaxInfo
 from .lbfgs import (
     LBFGSState,
+    lbfgs_accept,
     lbfgs_direction,
     lbfgs_info,
     lbfgs_init,
     lbfgs_running,
-    lbfgs_update,
+)
+from .linesearch import (
+    LineSearchState,
+    wolfe_evaluate,
+    wolfe_init,
+    wolfe_result,
+    wolfe_running,
 )
 from .mechanics import free_to_full, full_to_free
 from .options import RelaxOptions
@@ -79,22 +86,31 @@ _GROWTH = {"step": 1, "bisect": 2}
 class Relaxation(NamedTuple):
     """One lane's relaxation in progress: the first stage's iterate ``it``, its preconditioner
     ``factor`` (a :class:`~jaxcrack.precond.BlockFactor`, or ``()`` for plain L-BFGS), the
-    relaxed ``phi`` ``(M,)``, the pressure ``p`` and the grid index ``j`` its pass tries."""
+    relaxed ``phi`` ``(M,)``, the pressure ``p`` and the grid index ``j`` its pass tries; the
+    iteration in progress: its direction ``d`` ``(n,)``, ``dphi0 = g . d``, whether it is a
+    fresh (steepest-descent) one, its line search ``ls`` and whether that is under way
+    (``searching``)."""
 
     it: LBFGSState
     factor: Any
     phi: jax.Array
     p: jax.Array
     j: jax.Array
+    d: jax.Array
+    dphi0: jax.Array
+    fresh: jax.Array
+    ls: LineSearchState
+    searching: jax.Array
 
 
 class MachineStats(NamedTuple):
     """Counters since :func:`start` (int64 scalars). trips: trips of the loop; live: the
-    lanes not yet done, summed over trips; iterating: lane-iterations of first stages; evals:
-    their gradient evaluations; lockstep_evals: ``B`` times the most evaluations a lane made
-    in each trip's iteration (what the vmapped trip cost); transitions: lane transitions.
-    ``iterating / (B trips)`` is the lane utilisation, ``iterating / live`` the same without
-    the lanes that have finished their runs (the tail of a batch)."""
+    lanes not yet done, summed over trips; iterating: first-stage iterations completed;
+    evals: lane-evaluations of their line searches (at most one per lane and trip);
+    lockstep_evals: ``B`` per trip that evaluated (what the vmapped evaluations cost);
+    transitions: lane transitions. ``evals / (B trips)`` is the lane utilisation,
+    ``evals / live`` the same without the lanes that have finished their runs (the tail of a
+    batch)."""
 
     trips: jax.Array
     live: jax.Array
@@ -149,17 +165,26 @@ def _machine_fns(lattice, options: RelaxOptions, p_search: str):
             strip = x0 if stage.preconditioner == "strip" else None
             factor = preconditioner_factor(lattice, p, params, strip)
         it = lbfgs_init(pb.grad_fn, x0, value_and_grad_fn=descent_value_and_grad(pb, options))
-        return Relaxation(it, factor, pb.phi, p, j)
+        zero = jnp.zeros((), x0.dtype)
+        ls = wolfe_init(x0, zero, jnp.ones((), x0.dtype), it.f)
+        no = jnp.array(False)
+        return Relaxation(it, factor, pb.phi, p, j, jnp.zeros_like(x0), zero, no, ls, no)
 
     def running(r: Relaxation):
         return lbfgs_running(r.it, gtol, stage.maxiter)
 
-    def iterate(relax: Relaxation, go, params):
-        """One first-stage iteration of the lanes ``go`` of the batch ``relax``: the
-        iteration of :func:`~jaxcrack.lbfgs.lbfgs_minimize`, with its fall-back to steepest
+    def where(mask, new, old):
+        return jax.tree.map(
+            lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b),
+            new,
+            old,
+        )
+
+    def start_iterations(relax: Relaxation, go):
+        """The lanes ``go`` of the batch start an iteration of
+        :func:`~jaxcrack.lbfgs.lbfgs_minimize`: its direction, with the fall-back to steepest
         descent decided once for the batch (vmapped, ``lax.cond`` would pay the extra
-        preconditioner solve on every lane, every iteration) and the idle lanes masked in the
-        update (so their histories are not copied)."""
+        preconditioner solve on every lane, every iteration), and its line search."""
 
         def direction(r):
             hinv = hinv_of(r.factor)
@@ -167,7 +192,7 @@ def _machine_fns(lattice, options: RelaxOptions, p_search: str):
 
         d, fresh = jax.vmap(direction)(relax)
         if stage.preconditioner is not None:
-            dphi0 = jnp.sum(relax.it.g * d, axis=1)
+            dphi0 = jax.vmap(jnp.vdot)(relax.it.g, d)
             bad = go & (~(dphi0 < 0) | ~jnp.isfinite(dphi0))
 
             def steepest(d):
@@ -175,21 +200,35 @@ def _machine_fns(lattice, options: RelaxOptions, p_search: str):
                 return jnp.where(bad[:, None], sd, d)
 
             d = lax.cond(jnp.any(bad), steepest, lambda d: d, d)
+        dphi0 = jax.vmap(jnp.vdot)(relax.it.g, d)
+        one = jnp.ones((), d.dtype)
+        ls = jax.vmap(lambda x, dphi0, f: wolfe_init(x, dphi0, one, f))(
+            relax.it.x, dphi0, relax.it.f
+        )
+        new = relax._replace(d=d, dphi0=dphi0, fresh=fresh, ls=ls, searching=go)
+        return where(go, new, relax)
 
-        def update(r, d, fresh, active):
+    def evaluate(relax: Relaxation, go, params):
+        """One line-search evaluation of each lane ``go`` (the only gradient evaluation a lane
+        makes in a trip, so that no lane waits for another's longer search)."""
+
+        def one(r):
             pb = problem(lattice, r.phi, r.p, params)
-            it = lbfgs_update(
-                r.it,
-                d,
-                fresh,
-                pb.grad_fn,
-                descent_value_and_grad(pb, options),
-                armijo_ftol=options.armijo_ftol,
-                active=active,
+            vg = descent_value_and_grad(pb, options)
+            return wolfe_evaluate(
+                r.ls, vg, pb.grad_fn, r.it.x, r.d, r.dphi0, r.it.f, ftol=options.armijo_ftol
             )
-            return r._replace(it=it)
 
-        return jax.vmap(update)(relax, d, fresh, go)
+        return relax._replace(ls=where(go, jax.vmap(one)(relax), relax.ls))
+
+    def accept(relax: Relaxation, go):
+        """The lanes ``go``, whose line search has ended, take its step and store the pair."""
+
+        def one(r, active):
+            return lbfgs_accept(r.it, r.d, r.fresh, wolfe_result(r.ls), active=active)
+
+        it = jax.vmap(one)(relax, go)
+        return relax._replace(it=it, searching=relax.searching & ~go)
 
     def end_relax(r: Relaxation, params) -> tuple[jax.Array, RelaxInfo]:
         x, info = r.it.x, lbfgs_info(r.it, gtol)
@@ -198,7 +237,7 @@ def _machine_fns(lattice, options: RelaxOptions, p_search: str):
         pb = problem(lattice, r.phi, r.p, params)
         return fallback(lambda pb, x, opts, previous: (x, info), stage.rest)(pb, x, options)
 
-    return stage, growth, init_relax, running, iterate, end_relax
+    return stage, growth, init_relax, running, (start_iterations, evaluate, accept), end_relax
 
 
 def _idle_record(event: InvasionState, last: StepRecord) -> StepRecord:
@@ -251,9 +290,8 @@ def machine_step(
     """Run the lanes of ``m`` until some lane finishes an event (or all are done): returns
     ``(m, StepRecord)``, the record batched over lanes with ``flipped`` false for the lanes
     that made no event in this call. Pure; ``lattice``, ``options``, ``p_search`` static."""
-    stage, growth, init_relax, running, iterate, end_relax = _machine_fns(
-        lattice, options, p_search
-    )
+    stage, growth, init_relax, running, steps, end_relax = _machine_fns(lattice, options, p_search)
+    start_iterations, evaluate, accept = steps
     B = m.relaxing.shape[0]
 
     def transition(lane, g):
@@ -286,18 +324,24 @@ def machine_step(
     def trip(loop):
         m, fresh = loop
         relax, stats = m.relax, m.stats
-        # 1. one first-stage iteration of every lane in a relaxation
+        # 1. one gradient evaluation of every lane in a relaxation: a lane whose last
+        # iteration ended starts the next one (its direction), evaluates its line search once,
+        # and takes the step where the search has ended.
         if stage is not None:
-            go = m.relaxing & jax.vmap(running)(relax)
-
-            relax = lax.cond(jnp.any(go), lambda r: iterate(r, go, params), lambda r: r, relax)
-            nev = jnp.where(go, relax.it.nge - m.relax.it.nge, 0)
+            skip = lambda r: r  # noqa: E731
+            begin = m.relaxing & ~relax.searching & jax.vmap(running)(relax)
+            relax = lax.cond(jnp.any(begin), lambda r: start_iterations(r, begin), skip, relax)
+            go = m.relaxing & relax.searching
+            relax = lax.cond(jnp.any(go), lambda r: evaluate(r, go, params), skip, relax)
+            ended = go & ~jax.vmap(wolfe_running)(relax.ls)
+            relax = lax.cond(jnp.any(ended), lambda r: accept(r, ended), skip, relax)
             stats = stats._replace(
-                iterating=stats.iterating + jnp.sum(go),
-                evals=stats.evals + jnp.sum(nev),
-                lockstep_evals=stats.lockstep_evals + B * jnp.max(nev),
+                iterating=stats.iterating + jnp.sum(ended),
+                evals=stats.evals + jnp.sum(go),
+                lockstep_evals=stats.lockstep_evals + B * jnp.any(go),
             )
-            need = ~m.event.done & ~(m.relaxing & jax.vmap(running)(relax))
+            need = ~m.event.done & m.relaxing & ~relax.searching & ~jax.vmap(running)(relax)
+            need = need | (~m.event.done & ~m.relaxing)
         else:
             need = ~m.event.done
         need = need & ~fresh
