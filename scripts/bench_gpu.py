@@ -10,7 +10,9 @@ with its share of the budget, stopping early and saying so when the share is spe
 2. the Fig. 2 run at ``--big-n`` (80) for the rest of its share: events/s and the band table
    reached;
 3. a ``--seeds`` (64) lane ensemble of the Fig. 2 parameters at ``--ensemble-n`` (80) through
-   ``jaxcrack.Runner(batched=True)``: events/s of the batch after its first (compiling) call.
+   ``jaxcrack.Runner(batched=True)``, for each of ``--ensemble-modes`` (the per-lane machine,
+   then vmapped lanes in lockstep): events/s of the batch after its first (compiling) call,
+   and the machine's lane utilisation.
 
 The Newton direction is the pure-JAX block Cholesky (``--linear-solver blockchol``): SciPy's
 host solve would put a device-to-host round trip into every Newton iteration of every lane.
@@ -40,7 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_late import CASES, bands  # noqa: E402
 
 
-def _run(lat, gamma, prm, ropts, dry, deadline, batched=False):
+def _run(lat, gamma, prm, ropts, dry, deadline, batched=False, machine=False):
     """Step a Runner until it finishes or ``deadline`` (perf_counter) passes."""
     t0 = time.perf_counter()
     r = jc.Runner(
@@ -53,6 +55,7 @@ def _run(lat, gamma, prm, ropts, dry, deadline, batched=False):
         relax_options=ropts,
         batched=batched,
         shard=False,
+        machine=machine,
     )
     r.step()
     jax.block_until_ready(r.last_record.cell)
@@ -62,7 +65,8 @@ def _run(lat, gamma, prm, ropts, dry, deadline, batched=False):
         r.step()
     jax.block_until_ready(r.last_record.cell)
     wall = time.perf_counter() - t1
-    return r.results(), first, wall, r.finished
+    stats = jax.device_get(r.state.stats)._asdict() if machine else None
+    return r.results(), first, wall, r.finished, stats
 
 
 def _summary(res, first, wall, finished):
@@ -92,6 +96,11 @@ def main(argv=None):
     ap.add_argument("--big-n", type=int, default=80)
     ap.add_argument("--ensemble-n", type=int, default=80)
     ap.add_argument("--seeds", type=int, default=64)
+    ap.add_argument(
+        "--ensemble-modes",
+        default="machine,vmap",
+        help="how the ensemble's lanes run: machine (jaxcrack.machine) and/or vmap (lockstep)",
+    )
     ap.add_argument("--dry", type=float, default=0.3)
     ap.add_argument("--budget", type=float, default=420.0, help="seconds for all three parts")
     ap.add_argument("--solver", default="auto", choices=jc.SOLVERS)
@@ -131,35 +140,52 @@ def main(argv=None):
         # The first case may use half of what is left, the second the rest.
         left = d_small - time.perf_counter()
         dl = time.perf_counter() + (left / 2 if i == 0 else left)
-        res, first, wall, fin = _run(lat, gamma, prm, ropts, a.dry, dl)
+        res, first, wall, fin, _ = _run(lat, gamma, prm, ropts, a.dry, dl)
         out["whole_runs"][case] = dict(n=a.n, **_summary(res[0], first, wall, fin))
         print(f"[{case} {a.n}x{a.n}] {json.dumps(out['whole_runs'][case])}", flush=True)
 
     lat = jc.TriangularLattice(a.big_n, a.big_n)
     prm = jc.Params(**CASES["fig2"])
     gamma = jc.random_gamma(0, lat, prm.dgamma)
-    res, first, wall, fin = _run(lat, gamma, prm, ropts, a.dry, deadline("big"))
+    res, first, wall, fin, _ = _run(lat, gamma, prm, ropts, a.dry, deadline("big"))
     out["big_run"] = dict(n=a.big_n, case="fig2", **_summary(res[0], first, wall, fin))
     print(f"[fig2 {a.big_n}x{a.big_n}] {json.dumps(out['big_run'])}", flush=True)
 
     lat = jc.TriangularLattice(a.ensemble_n, a.ensemble_n)
     gammas = jnp.stack([jc.random_gamma(s, lat, prm.dgamma) for s in range(a.seeds)])
-    res, first, wall, fin = _run(lat, gammas, prm, ropts, a.dry, deadline("ensemble"), True)
-    n_events = [x.n_events for x in res]
-    # Events after the first call, which compiled the batched step.
-    after = sum(n_events) - sum(1 for n in n_events if n)
-    out["ensemble"] = dict(
-        n=a.ensemble_n,
-        lanes=a.seeds,
-        case="fig2",
-        events_total=int(sum(n_events)),
-        first_call_s=round(first, 2),
-        wall_after_first_s=round(wall, 2),
-        events_per_s=round(after / wall, 2) if wall > 0 else None,
-        finished=bool(fin),
-        nonconverged=int(sum(int((~x.events.converged).sum()) for x in res)),
-    )
-    print(f"[ensemble] {json.dumps(out['ensemble'])}", flush=True)
+    modes = a.ensemble_modes.split(",")
+    out["ensemble"] = {}
+    for i, mode in enumerate(modes):
+        # Each mode gets an equal part of what is left of the ensemble's share.
+        left = deadline("ensemble") - time.perf_counter()
+        dl = time.perf_counter() + left / (len(modes) - i)
+        res, first, wall, fin, stats = _run(
+            lat, gammas, prm, ropts, a.dry, dl, batched=True, machine=mode == "machine"
+        )
+        n_events = [x.n_events for x in res]
+        # Events after the first call, which compiled the batched step.
+        after = sum(n_events) - (sum(1 for n in n_events if n) if mode == "vmap" else 1)
+        row = dict(
+            n=a.ensemble_n,
+            lanes=a.seeds,
+            case="fig2",
+            mode=mode,
+            events_total=int(sum(n_events)),
+            first_call_s=round(first, 2),
+            wall_after_first_s=round(wall, 2),
+            events_per_s=round(after / wall, 2) if wall > 0 else None,
+            finished=bool(fin),
+            nonconverged=int(sum(int((~x.events.converged).sum()) for x in res)),
+        )
+        if stats is not None:
+            B, trips = a.seeds, max(int(stats["trips"]), 1)
+            row.update(
+                trips=int(stats["trips"]),
+                lane_utilisation=round(int(stats["evals"]) / (B * trips), 3),
+                live_lane_utilisation=round(int(stats["evals"]) / max(int(stats["live"]), 1), 3),
+            )
+        out["ensemble"][mode] = row
+        print(f"[ensemble {mode}] {json.dumps(row)}", flush=True)
     out["total_s"] = round(time.perf_counter() - start, 1)
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(out, indent=1) + "\n")

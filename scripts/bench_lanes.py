@@ -127,6 +127,7 @@ def main(argv=None):
         "--modes", default="vmap,serial,threads,machine", help="of vmap,serial,threads,machine"
     )
     ap.add_argument("--workers", type=int, default=None, help="threads (default: CPU cores)")
+    ap.add_argument("--repeat", type=int, default=1, help="serial/machine pairs (medians)")
     ap.add_argument("--p-search", nargs="+", default=list(jc.P_SEARCHES), choices=jc.P_SEARCHES)
     a = ap.parse_args(argv)
     modes = a.modes.split(",")
@@ -141,11 +142,23 @@ def main(argv=None):
         warm = opts.replace(max_events=1)
         _one(lat, gammas[0], prm, warm)
         row = dict(p_search=ps)
-        # serial first: it is the reference of the other two
-        ref, ws = serial(lat, gammas, prm, opts)
+        if "machine" in modes:
+            machine(lat, gammas, prm, warm)
+        # serial first: it is the reference of the others. With --repeat, serial runs and the
+        # machine alternate, and the medians (and the median of the pairwise ratios) are
+        # reported, so that a slow spell of a shared machine does not fall on one side only.
+        walls_s, walls_m = [], []
+        for _ in range(a.repeat):
+            ref, ws = serial(lat, gammas, prm, opts)
+            walls_s.append(ws)
+            if "machine" in modes:
+                res, wm, util = machine(lat, gammas, prm, opts)
+                walls_m.append(wm)
+        ws = float(np.median(walls_s))
         ns = sum(x.n_events for x in ref)
         row.update(serial_events=ns, serial_wall_s=round(ws, 2),
-                   serial_events_per_s=round(ns / ws, 2))  # fmt: skip
+                   serial_events_per_s=round(ns / ws, 2),
+                   serial_walls_s=[round(w, 2) for w in walls_s])  # fmt: skip
         if "vmap" in modes:
             batched(lat, gammas, prm, warm)
             nb, wb, util = batched(lat, gammas, prm, opts)
@@ -159,14 +172,15 @@ def main(argv=None):
                        threads_events_per_s=round(nt / wt, 2),
                        threads_over_serial=round((nt / wt) / (ns / ws), 3))  # fmt: skip
         if "machine" in modes:
-            machine(lat, gammas, prm, warm)
-            res, wm, util = machine(lat, gammas, prm, opts)
+            wm = float(np.median(walls_m))
+            ratio = float(np.median(np.asarray(walls_s) / np.asarray(walls_m)))
             nm = sum(x.n_events for x in res)
             cmp = [same_flips(x, y) for x, y in zip(res, ref, strict=True)]
             dms = [d for _, d in cmp if d is not None]
             row.update(machine_events=nm, machine_wall_s=round(wm, 2),
                        machine_events_per_s=round(nm / wm, 2),
-                       machine_over_serial=round((nm / wm) / (ns / ws), 3), **util,
+                       machine_walls_s=[round(w, 2) for w in walls_m],
+                       machine_over_serial=round(ratio, 3), **util,
                        machine_same_flips=sum(s for s, _ in cmp),
                        machine_max_margin_diff=max(dms) if dms else None)  # fmt: skip
         rows.append(row)

@@ -173,8 +173,10 @@ def test_bench_lanes_and_p_search_scripts(tmp_path):
     argv = ["--n", "6", "--seeds", "2", "--events", "3", "--solver", "plbfgs", "--out", str(out)]
     load("bench_lanes").main(argv)
     for row in json.loads(out.read_text())["runs"]:
-        assert row["batch_events"] == row["serial_events"] == 6
+        assert row["batch_events"] == row["serial_events"] == row["machine_events"] == 6
         assert 0 < row["utilisation_upper_bound"] <= 1
+        assert 0 < row["lane_utilisation"] <= row["live_lane_utilisation"] <= 1
+        assert row["machine_same_flips"] == 2
     row = load("bench_p_search").compare("fig2", 6, 4, 10, solver="plbfgs")
     assert row["same_flips"] and row["bisect"]["p_step_relaxations"] > 0
     assert row["bisect"]["p_step_relaxations"] < row["step"]["p_step_relaxations"]
@@ -186,7 +188,10 @@ def test_bench_lanes_and_p_search_scripts(tmp_path):
     res = json.loads(out.read_text())
     for part in (*res["whole_runs"].values(), res["big_run"]):
         assert part["events"] >= 1 and part["nonconverged"] == 0 and part["bands"], part
-    assert res["ensemble"]["lanes"] == 2 and res["ensemble"]["events_total"] >= 2
+    for mode in ("machine", "vmap"):
+        row = res["ensemble"][mode]
+        assert row["lanes"] == 2 and row["events_total"] >= 2 and row["mode"] == mode
+    assert 0 < res["ensemble"]["machine"]["lane_utilisation"] <= 1
     assert res["meta"]["backend"] == jax.default_backend()
     # The whole-run harness (scripts/bench_late.py): a spec equal to the default options names
     # the same run, so the flips agree; every band reports its cost per event in gradient

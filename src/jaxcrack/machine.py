@@ -5,8 +5,10 @@ pressure search, the solver's iterations) until its slowest lane is done, so the
 idle (docs/benchmarks.md, "Vmapped lanes against serial runs": 40-60 % of the lane-work).
 Here one call is one ``while_loop`` of *trips* over a batch of ``B`` lanes. In a trip
 
-1. every lane in the middle of a relaxation takes one iteration of its solver's L-BFGS first
-   stage (:func:`jaxcrack.solvers.first_stage`), vmapped over the lanes, masked for the others;
+1. every lane in the middle of a relaxation makes one gradient evaluation of its solver's
+   L-BFGS first stage (:func:`jaxcrack.solvers.first_stage`): a lane whose last iteration has
+   ended starts the next (its direction), each evaluates its line search once, and a lane
+   whose search has ended takes the step (vmapped over the lanes, masked for the others);
 2. every lane whose relaxation has ended, or that is at an event boundary, makes its
    transition on its own (a loop over those lanes, nothing vmapped): it finishes the
    relaxation (running the solver's later stages where the first did not converge), books
@@ -16,8 +18,11 @@ Here one call is one ``while_loop`` of *trips* over a batch of ``B`` lanes. In a
 The call returns after the first trip in which some lane finished an event (or when every lane
 is done); the other lanes keep their solver state in :class:`MachineState` and go on from it
 in the next call. So each call gives each lane at most one event, as vmapped ``advance`` does,
-and :class:`~jaxcrack.invasion.Runner` drives both the same way. A lane waits for another only
-inside a trip (the line searches of one iteration are in lockstep).
+and :class:`~jaxcrack.invasion.Runner` drives both the same way. No lane waits for another's
+relaxation, pressure search or line search; the lanes that are done (a batch's tail) still
+take their share of every vmapped evaluation. Measured in docs/benchmarks.md ("Lanes as a
+per-lane state machine"): on a CPU a trip of ``B`` lanes costs as much as ``B`` single-lane
+evaluations, so the machine pays where the lanes of a trip run in parallel (a GPU).
 
 The passes are those of :func:`~jaxcrack.step.advance`, built from the same functions, and the
 first stage is :func:`~jaxcrack.lbfgs.lbfgs_minimize`'s own iteration, so each lane makes the
@@ -205,8 +210,11 @@ def _machine_fns(lattice, options: RelaxOptions, p_search: str):
         ls = jax.vmap(lambda x, dphi0, f: wolfe_init(x, dphi0, one, f))(
             relax.it.x, dphi0, relax.it.f
         )
-        new = relax._replace(d=d, dphi0=dphi0, fresh=fresh, ls=ls, searching=go)
-        return where(go, new, relax)
+        # Only the fields of the iteration change (a select over the whole relaxation would
+        # copy every lane's history each trip).
+        old = (relax.d, relax.dphi0, relax.fresh, relax.ls, relax.searching)
+        d, dphi0, fresh, ls, searching = where(go, (d, dphi0, fresh, ls, go), old)
+        return relax._replace(d=d, dphi0=dphi0, fresh=fresh, ls=ls, searching=searching)
 
     def evaluate(relax: Relaxation, go, params):
         """One line-search evaluation of each lane ``go`` (the only gradient evaluation a lane
