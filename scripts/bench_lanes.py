@@ -152,7 +152,7 @@ def main(argv=None):
             ref, ws = serial(lat, gammas, prm, opts)
             walls_s.append(ws)
             if "machine" in modes:
-                res, wm, util = machine(lat, gammas, prm, opts)
+                res, wm, mstats = machine(lat, gammas, prm, opts)
                 walls_m.append(wm)
         ws = float(np.median(walls_s))
         ns = sum(x.n_events for x in ref)
@@ -180,7 +180,7 @@ def main(argv=None):
             row.update(machine_events=nm, machine_wall_s=round(wm, 2),
                        machine_events_per_s=round(nm / wm, 2),
                        machine_walls_s=[round(w, 2) for w in walls_m],
-                       machine_over_serial=round(ratio, 3), **util,
+                       machine_over_serial=round(ratio, 3), **mstats,
                        machine_same_flips=sum(s for s, _ in cmp),
                        machine_max_margin_diff=max(dms) if dms else None)  # fmt: skip
         rows.append(row)

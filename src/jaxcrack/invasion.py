@@ -111,7 +111,9 @@ class Runner:
     there (a stop flag), write the events, or save :meth:`resume_point` and later continue the
     run exactly with ``Runner(..., resume=point)``. ``relax_options`` sets the tunables of the
     relaxation (:class:`~jaxcrack.options.RelaxOptions`; its solver, gtol and maxiter must be the
-    run's). :meth:`results` gives the
+    run's). ``machine=True`` (with ``batched=True``) steps the lanes with the per-lane state
+    machine of :mod:`jaxcrack.machine` instead of vmapped :func:`~jaxcrack.step.advance`; a
+    call still gives each lane at most one flip. :meth:`results` gives the
     :class:`~jaxcrack.results.SimulationResult` list at any boundary.
 
     Resuming is bitwise exact on one machine: the continued run executes the same compiled step
@@ -590,11 +592,13 @@ def simulate_batch(
     vmapped lanes fill the device and threads do not.
 
     ``lanes="machine"``: one compiled program for all lanes, as ``"vmap"``, but without
-    lockstep: each lane runs its own phase (one solver iteration per trip of one flat loop,
-    :mod:`jaxcrack.machine`), so no lane waits for another's relaxation or pressure search.
-    Each lane makes the flips of its :func:`simulate` run (equal to rounding). It pays for the
-    L-BFGS first stage of ``"lbfgs"``, ``"plbfgs"``, ``"plbfgs-strip"`` and ``"auto"``; the
-    other solvers run each lane's event whole, one lane after another. One device.
+    lockstep: each lane runs its own phase (one gradient evaluation per trip of one flat loop,
+    :mod:`jaxcrack.machine`), so no lane waits for another's relaxation, pressure search or
+    line search. Each lane makes the flips of its :func:`simulate` run (equal to rounding).
+    This works for the L-BFGS first stage of ``"lbfgs"``, ``"plbfgs"``, ``"plbfgs-strip"``
+    and ``"auto"``. The other solvers run each lane's event whole, one lane after another. It
+    runs on one device and is meant for GPUs: on a CPU a vmapped trip costs as much as its
+    lanes run one by one (docs/benchmarks.md, "Lanes as a per-lane state machine").
     """
     require_x64()
     if lanes not in LANE_MODES:

@@ -64,6 +64,7 @@ from .params import Params
 from .relaxation import problem
 from .solvers import descent_value_and_grad, fallback, first_stage, preconditioner_factor
 from .step import (
+    P_SEARCH_GROWTH,
     InvasionState,
     PassCarry,
     StepRecord,
@@ -84,8 +85,6 @@ __all__ = [
     "machine_step",
     "compiled_machine",
 ]
-
-_GROWTH = {"step": 1, "bisect": 2}
 
 
 class Relaxation(NamedTuple):
@@ -154,7 +153,7 @@ def _set_lane(tree, b, lane):
 def _machine_fns(lattice, options: RelaxOptions, p_search: str):
     """The per-lane pieces of a trip for this lattice and options."""
     stage = first_stage(options)
-    growth = _GROWTH[p_search]
+    growth = P_SEARCH_GROWTH[p_search]
     gtol = options.gtol
 
     def hinv_of(factor):

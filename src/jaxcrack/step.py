@@ -48,6 +48,7 @@ __all__ = [
     "Stops",
     "SEED_AXIS",
     "PassCarry",
+    "P_SEARCH_GROWTH",
     "relax_state",
     "begin_passes",
     "passes_go_on",
@@ -143,7 +144,8 @@ def _p_of(k, params):
     return k.astype(jnp.float64) * params.dp
 
 
-_GROWTH = {"step": 1, "bisect": 2}
+# How far the pressure search of each p_search mode widens its trial step after a stable one.
+P_SEARCH_GROWTH = {"step": 1, "bisect": 2}
 
 
 def begin_passes(lattice, state: InvasionState, gamma, params: Params):
@@ -307,7 +309,7 @@ def advance(
     Returns ``(new_state, StepRecord)``. A lane that is already done is returned unchanged.
     """
     active = ~state.done
-    growth = _GROWTH[p_search]
+    growth = P_SEARCH_GROWTH[p_search]
     c0, has_wet = begin_passes(lattice, state, gamma, params)
 
     # One loop, one relaxation site: each pass either relaxes at a tried grid pressure (P2)
