@@ -29,20 +29,21 @@ def _same_run(m, s, lat):
 
 
 @pytest.mark.parametrize(
-    "K, G, dgamma, p_search",
+    "K, G, dgamma, p_search, transitions",
     [
-        (1e4, 1e3, 1e-2, "step"),  # IP-like
-        (1e5, 2e4, 1e-3, "bisect"),  # crack-like (the Fig. 2 parameters)
+        (1e4, 1e3, 1e-2, "step", "loop"),  # IP-like
+        # crack-like (the Fig. 2 parameters), with the transitions of an accelerator
+        (1e5, 2e4, 1e-3, "bisect", "vmap"),
     ],
 )
-def test_machine_lanes_make_the_flips_of_single_runs(K, G, dgamma, p_search):
+def test_machine_lanes_make_the_flips_of_single_runs(K, G, dgamma, p_search, transitions):
     lat = jc.TriangularLattice(6, 6)
     prm = jc.Params(K, G, dgamma)
     B = 4
     gammas = jnp.stack([jc.random_gamma(s, lat, dgamma) for s in range(B)])
     # Lanes stop on different conditions and at different events: each on its own.
     opts = jc.RunOptions(stop_depth=0.6, max_events=20, p_search=p_search)
-    r = jc.Runner(lat, gammas, prm, options=opts, batched=True, machine=True)
+    r = jc.Runner(lat, gammas, prm, options=opts, batched=True, machine=transitions)
     calls = 0
     while not r.finished:
         new = r.step()
@@ -107,6 +108,8 @@ def test_machine_refuses_what_it_cannot_do():
     gamma = jc.random_gamma(0, lat, 1e-3)
     with pytest.raises(ValueError, match="batched=True"):
         jc.Runner(lat, gamma, prm, machine=True)
+    with pytest.raises(ValueError, match="machine must be a bool or one of"):
+        jc.Runner(lat, gamma[None], prm, batched=True, machine="threads")
     with pytest.raises(ValueError, match="shard=True"):
         jc.simulate_batch(lat, gamma[None], prm, lanes="machine", shard=True)
     with pytest.raises(ValueError, match="lanes must be one of"):

@@ -27,7 +27,7 @@ from .disorder import check_gamma, warn_gamma_range
 from .initial import check_initial_phi, start_index
 from .lanes import cpu_cores, run_to_end
 from .lattice import TriangularLattice, check_run_memory
-from .machine import compiled_machine
+from .machine import TRANSITIONS, compiled_machine
 from .options import RelaxOptions, RunOptions, relax_options_of, run_options_of
 from .params import Params
 from .results import ResumePoint, SimulationResult, Snapshot, make_result, versions
@@ -113,8 +113,9 @@ class Runner:
     relaxation (:class:`~jaxcrack.options.RelaxOptions`; its solver, gtol and maxiter must be the
     run's). ``machine=True`` (with ``batched=True``) steps the lanes with the per-lane state
     machine of :mod:`jaxcrack.machine` instead of vmapped :func:`~jaxcrack.step.advance`; a
-    call still gives each lane at most one flip. :meth:`results` gives the
-    :class:`~jaxcrack.results.SimulationResult` list at any boundary.
+    call still gives each lane at most one flip (``"loop"`` or ``"vmap"`` name how its
+    transitions run; ``True`` takes :func:`~jaxcrack.machine.default_transitions`).
+    :meth:`results` gives the :class:`~jaxcrack.results.SimulationResult` list at any boundary.
 
     Resuming is bitwise exact on one machine: the continued run executes the same compiled step
     on the same float64 inputs as the uninterrupted one.
@@ -137,6 +138,8 @@ class Runner:
         **run_kwargs,
     ):
         require_x64()
+        if machine not in (False, True, *TRANSITIONS):
+            raise ValueError(f"machine must be a bool or one of {TRANSITIONS}, got {machine!r}")
         if machine and not batched:
             raise ValueError("machine=True runs batched lanes: pass batched=True")
         if machine and shard:
@@ -200,7 +203,10 @@ class Runner:
         gamma_j = jnp.asarray(np.concatenate([gamma_b, np.repeat(gamma_b[-1:], pad, axis=0)]))
         self._gamma_in = gamma_j if self.batched else gamma_j[0]
         if self.machine:
-            machine_start, self._step = compiled_machine(lattice, self.relax_options, opts.p_search)
+            transitions = machine if isinstance(machine, str) else None
+            machine_start, self._step = compiled_machine(
+                lattice, self.relax_options, opts.p_search, transitions
+            )
         else:
             self._step = compiled_advance(
                 lattice, self.relax_options, self.batched, self.n_shards, opts.p_search

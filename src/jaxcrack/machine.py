@@ -42,7 +42,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from . import precond
-from .contract import RelaxInfo
+from .contract import RelaxInfo, no_relaxation
 from .lbfgs import (
     LBFGSState,
     lbfgs_accept,
@@ -78,6 +78,8 @@ from .step import (
 )
 
 __all__ = [
+    "TRANSITIONS",
+    "default_transitions",
     "Relaxation",
     "MachineStats",
     "MachineState",
@@ -85,6 +87,10 @@ __all__ = [
     "machine_step",
     "compiled_machine",
 ]
+
+
+# How a trip makes the transitions of the lanes that need one (see machine_step).
+TRANSITIONS = ("loop", "vmap")
 
 
 class Relaxation(NamedTuple):
@@ -142,6 +148,13 @@ class MachineState(NamedTuple):
     stats: MachineStats
 
 
+def _select(mask, new, old):
+    """``new`` in the lanes of ``mask`` ``(B,)``, ``old`` elsewhere (pytrees, lane axis first)."""
+    return jax.tree.map(
+        lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b), new, old
+    )
+
+
 def _lane(tree, b):
     return jax.tree.map(lambda a: a[b], tree)
 
@@ -177,13 +190,6 @@ def _machine_fns(lattice, options: RelaxOptions, p_search: str):
     def running(r: Relaxation):
         return lbfgs_running(r.it, gtol, stage.maxiter)
 
-    def where(mask, new, old):
-        return jax.tree.map(
-            lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b),
-            new,
-            old,
-        )
-
     def start_iterations(relax: Relaxation, go):
         """The lanes ``go`` of the batch start an iteration of
         :func:`~jaxcrack.lbfgs.lbfgs_minimize`: its direction, with the fall-back to steepest
@@ -212,7 +218,7 @@ def _machine_fns(lattice, options: RelaxOptions, p_search: str):
         # Only the fields of the iteration change (a select over the whole relaxation would
         # copy every lane's history each trip).
         old = (relax.d, relax.dphi0, relax.fresh, relax.ls, relax.searching)
-        d, dphi0, fresh, ls, searching = where(go, (d, dphi0, fresh, ls, go), old)
+        d, dphi0, fresh, ls, searching = _select(go, (d, dphi0, fresh, ls, go), old)
         return relax._replace(d=d, dphi0=dphi0, fresh=fresh, ls=ls, searching=searching)
 
     def evaluate(relax: Relaxation, go, params):
@@ -226,7 +232,7 @@ def _machine_fns(lattice, options: RelaxOptions, p_search: str):
                 r.ls, vg, pb.grad_fn, r.it.x, r.d, r.dphi0, r.it.f, ftol=options.armijo_ftol
             )
 
-        return relax._replace(ls=where(go, jax.vmap(one)(relax), relax.ls))
+        return relax._replace(ls=_select(go, jax.vmap(one)(relax), relax.ls))
 
     def accept(relax: Relaxation, go):
         """The lanes ``go``, whose line search has ended, take its step and store the pair."""
@@ -237,14 +243,13 @@ def _machine_fns(lattice, options: RelaxOptions, p_search: str):
         it = jax.vmap(one)(relax, go)
         return relax._replace(it=it, searching=relax.searching & ~go)
 
-    def end_relax(r: Relaxation, params) -> tuple[jax.Array, RelaxInfo]:
-        x, info = r.it.x, lbfgs_info(r.it, gtol)
-        if stage.rest is None:
-            return x, info
+    def rest(r: Relaxation, x, info: RelaxInfo, params) -> tuple[jax.Array, RelaxInfo]:
+        """The solver's later stages from the first stage's unconverged ``(x, info)``,
+        composed as :func:`~jaxcrack.solvers.fallback` composes them."""
         pb = problem(lattice, r.phi, r.p, params)
         return fallback(lambda pb, x, opts, previous: (x, info), stage.rest)(pb, x, options)
 
-    return stage, growth, init_relax, running, (start_iterations, evaluate, accept), end_relax
+    return stage, growth, init_relax, running, (start_iterations, evaluate, accept), rest
 
 
 def _idle_record(event: InvasionState, last: StepRecord) -> StepRecord:
@@ -293,22 +298,31 @@ def machine_step(
     params: Params,
     stops: Stops,
     p_search: str = "step",
+    transitions: str = "loop",
 ):
     """Run the lanes of ``m`` until some lane finishes an event (or all are done): returns
     ``(m, StepRecord)``, the record batched over lanes with ``flipped`` false for the lanes
-    that made no event in this call. Pure; ``lattice``, ``options``, ``p_search`` static."""
-    stage, growth, init_relax, running, steps, end_relax = _machine_fns(lattice, options, p_search)
+    that made no event in this call. Pure; ``lattice``, ``options``, ``p_search`` and
+    ``transitions`` static.
+
+    ``transitions``: ``"loop"`` makes the lanes' transitions one lane after another, each only
+    where it is needed (its cost follows the lanes that need one: the choice on a CPU, where a
+    vmapped transition costs as much as ``B`` single ones); ``"vmap"`` makes them for all lanes
+    at once and keeps the lanes that needed one (one transition's time where the lanes run in
+    parallel: a GPU). The later stages of ``auto`` (rare) always run lane by lane."""
+    if transitions not in TRANSITIONS:
+        raise ValueError(f"transitions must be one of {TRANSITIONS}, got {transitions!r}")
+    stage, growth, init_relax, running, steps, rest = _machine_fns(lattice, options, p_search)
     start_iterations, evaluate, accept = steps
     B = m.relaxing.shape[0]
 
-    def transition(lane, g):
+    def transition(lane, g, x, info):
         ev, c, has_wet, relax, relaxing, rec = lane
         if stage is None:  # the whole event at once, as advance makes it
             new_ev, rec = advance(lattice, options, ev, g, params, stops, p_search)
             return (new_ev, c, has_wet, relax, jnp.array(False), rec), jnp.array(True)
 
         def after_relax(_):
-            x, info = end_relax(relax, params)
             u = free_to_full(lattice, x)
             return end_pass(lattice, c, u, info, relax.p, relax.j, g, growth), has_wet
 
@@ -352,25 +366,53 @@ def machine_step(
         else:
             need = ~m.event.done
         need = need & ~fresh
-        # 2. each lane that needs one makes its transition on its own
+        # 2. each lane that needs one makes its transition
         lanes = (m.event, m.carry, m.has_wet, relax, m.relaxing, m.record)
+        if stage is not None:
+            x = relax.it.x
+            info = jax.vmap(lambda it: lbfgs_info(it, options.gtol))(relax.it)
+        else:  # unused: the transition makes the whole event
+            x = jnp.zeros((B, 1))
+            info = jax.vmap(lambda _: no_relaxation())(jnp.arange(B))
+        if stage is not None and stage.rest is not None:
+            more = need & m.relaxing & ~info.converged
 
-        def one(b, c):
-            lanes, fresh = c
+            def rest_of(b, xi):
+                def run(xi):
+                    x, info = xi
+                    xb, ib = rest(_lane(relax, b), x[b], _lane(info, b), params)
+                    return x.at[b].set(xb), _set_lane(info, b, ib)
 
-            def move(c):
+                return lax.cond(more[b], run, lambda xi: xi, xi)
+
+            x, info = lax.cond(
+                jnp.any(more), lambda xi: lax.fori_loop(0, B, rest_of, xi), lambda xi: xi, (x, info)
+            )
+
+        if transitions == "vmap":
+
+            def all_lanes(c):
                 lanes, fresh = c
-                lane, finished = transition(_lane(lanes, b), gamma[b])
-                return _set_lane(lanes, b, lane), fresh.at[b].set(finished)
+                new, finished = jax.vmap(transition)(lanes, gamma, x, info)
+                return _select(need, new, lanes), fresh | (need & finished)
 
-            return lax.cond(need[b], move, lambda c: c, (lanes, fresh))
+            moved = all_lanes
+        else:
 
-        lanes, fresh = lax.cond(
-            jnp.any(need),
-            lambda c: lax.fori_loop(0, B, one, c),
-            lambda c: c,
-            (lanes, fresh),
-        )
+            def one(b, c):
+                lanes, fresh = c
+
+                def move(c):
+                    lanes, fresh = c
+                    lane, finished = transition(_lane(lanes, b), gamma[b], x[b], _lane(info, b))
+                    return _set_lane(lanes, b, lane), fresh.at[b].set(finished)
+
+                return lax.cond(need[b], move, lambda c: c, (lanes, fresh))
+
+            def moved(c):
+                return lax.fori_loop(0, B, one, c)
+
+        lanes, fresh = lax.cond(jnp.any(need), moved, lambda c: c, (lanes, fresh))
         ev, carry, has_wet, relax, relaxing, record = lanes
         stats = stats._replace(
             trips=stats.trips + 1,
@@ -397,11 +439,22 @@ def machine_step(
     return m, out
 
 
+def default_transitions() -> str:
+    """``"loop"`` on a CPU, ``"vmap"`` on an accelerator (see :func:`machine_step`)."""
+    return "loop" if jax.default_backend() == "cpu" else "vmap"
+
+
 @functools.cache
-def compiled_machine(lattice, options: RelaxOptions, p_search: str = "step"):
-    """``(start, step)`` jitted for one lattice, options and ``p_search`` (cached):
-    ``start(event, gamma, params) -> MachineState`` and
-    ``step(m, gamma, params, stops) -> (m, StepRecord)`` (:func:`machine_step`)."""
+def compiled_machine(lattice, options: RelaxOptions, p_search: str = "step", transitions=None):
+    """``(start, step)`` jitted for one lattice, options, ``p_search`` and ``transitions``
+    (default :func:`default_transitions`; cached): ``start(event, gamma, params) ->
+    MachineState`` and ``step(m, gamma, params, stops) -> (m, StepRecord)``
+    (:func:`machine_step`)."""
+    transitions = transitions or default_transitions()
     start_fn = jax.jit(functools.partial(start, lattice, options, p_search=p_search))
-    step_fn = jax.jit(functools.partial(machine_step, lattice, options, p_search=p_search))
+    step_fn = jax.jit(
+        functools.partial(
+            machine_step, lattice, options, p_search=p_search, transitions=transitions
+        )
+    )
     return start_fn, step_fn
