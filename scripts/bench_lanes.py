@@ -63,19 +63,19 @@ def serial(lat, gammas, prm, opts):
     return out, time.perf_counter() - t
 
 
-def machine(lat, gammas, prm, opts):
+def machine(lat, gammas, prm, opts, slots=None):
     """``simulate_batch(..., lanes="machine")`` stepped call by call (:mod:`jaxcrack.machine`):
     one compiled program, each lane in its own phase. Its utilisation is measured, not bounded:
     the lane-evaluations of the solvers' first stages (one per lane and trip at most) over
     ``B`` times the trips of the loop, also counted over the live lanes only (without the
     batch's tail), and over the trips that evaluated."""
-    r = jc.Runner(lat, gammas, prm, options=opts, batched=True, machine=True)
+    r = jc.Runner(lat, gammas, prm, options=opts, batched=True, machine=True, slots=slots)
     t = time.perf_counter()
     while not r.finished:
         r.step()
     wall = time.perf_counter() - t
     st = jax.device_get(r.state.stats)
-    B = len(gammas)
+    B = len(gammas) if slots is None else min(slots, len(gammas))
     util = dict(
         trips=int(st.trips),
         lane_utilisation=round(int(st.evals) / max(B * int(st.trips), 1), 3),
@@ -128,6 +128,9 @@ def main(argv=None):
     )
     ap.add_argument("--workers", type=int, default=None, help="threads (default: CPU cores)")
     ap.add_argument("--repeat", type=int, default=1, help="serial/machine pairs (medians)")
+    ap.add_argument(
+        "--slots", type=int, default=None, help="machine lanes at once (default: one per seed)"
+    )
     ap.add_argument("--p-search", nargs="+", default=list(jc.P_SEARCHES), choices=jc.P_SEARCHES)
     a = ap.parse_args(argv)
     modes = a.modes.split(",")
@@ -143,7 +146,8 @@ def main(argv=None):
         _one(lat, gammas[0], prm, warm)
         row = dict(p_search=ps)
         if "machine" in modes:
-            machine(lat, gammas, prm, warm)
+            # with slots, one run more than slots, so that the refill compiles here too
+            machine(lat, gammas[: a.slots + 1] if a.slots else gammas, prm, warm, a.slots)
         # serial first: it is the reference of the others. With --repeat, serial runs and the
         # machine alternate, and the medians (and the median of the pairwise ratios) are
         # reported, so that a slow spell of a shared machine does not fall on one side only.
@@ -152,7 +156,7 @@ def main(argv=None):
             ref, ws = serial(lat, gammas, prm, opts)
             walls_s.append(ws)
             if "machine" in modes:
-                res, wm, mstats = machine(lat, gammas, prm, opts)
+                res, wm, mstats = machine(lat, gammas, prm, opts, a.slots)
                 walls_m.append(wm)
         ws = float(np.median(walls_s))
         ns = sum(x.n_events for x in ref)

@@ -29,21 +29,22 @@ def _same_run(m, s, lat):
 
 
 @pytest.mark.parametrize(
-    "K, G, dgamma, p_search, transitions",
+    "K, G, dgamma, p_search, transitions, runs",
     [
-        (1e4, 1e3, 1e-2, "step", "loop"),  # IP-like
+        # IP-like: 6 runs on 4 lanes, so that lanes that end take the runs not yet started
+        (1e4, 1e3, 1e-2, "step", "loop", 6),
         # crack-like (the Fig. 2 parameters), with the transitions of an accelerator
-        (1e5, 2e4, 1e-3, "bisect", "vmap"),
+        (1e5, 2e4, 1e-3, "bisect", "vmap", 4),
     ],
 )
-def test_machine_lanes_make_the_flips_of_single_runs(K, G, dgamma, p_search, transitions):
+def test_machine_lanes_make_the_flips_of_single_runs(K, G, dgamma, p_search, transitions, runs):
     lat = jc.TriangularLattice(6, 6)
     prm = jc.Params(K, G, dgamma)
     B = 4
-    gammas = jnp.stack([jc.random_gamma(s, lat, dgamma) for s in range(B)])
+    gammas = jnp.stack([jc.random_gamma(s, lat, dgamma) for s in range(runs)])
     # Lanes stop on different conditions and at different events: each on its own.
     opts = jc.RunOptions(stop_depth=0.6, max_events=20, p_search=p_search)
-    r = jc.Runner(lat, gammas, prm, options=opts, batched=True, machine=transitions)
+    r = jc.Runner(lat, gammas, prm, options=opts, batched=True, machine=transitions, slots=B)
     calls = 0
     while not r.finished:
         new = r.step()
@@ -52,8 +53,9 @@ def test_machine_lanes_make_the_flips_of_single_runs(K, G, dgamma, p_search, tra
         lanes = [e.lane for e in new]
         assert len(lanes) == len(set(lanes)) and (lanes or r.finished)
     batch = r.results()
-    assert len(batch) == B and calls >= max(x.n_events for x in batch)
-    for b in range(B):
+    assert len(batch) == runs and calls >= max(x.n_events for x in batch)
+    assert r._slots.next_run == runs  # every run started
+    for b in range(runs):
         single = jc.simulate(lat, gammas[b], prm, **opts.to_dict(), progress=False)
         _same_run(batch[b], single, lat)
     # Each trip iterates at most every lane; the flip relaxations alone take this many
@@ -108,6 +110,10 @@ def test_machine_refuses_what_it_cannot_do():
     gamma = jc.random_gamma(0, lat, 1e-3)
     with pytest.raises(ValueError, match="batched=True"):
         jc.Runner(lat, gamma, prm, machine=True)
+    with pytest.raises(ValueError, match="slots is for lanes='machine' only"):
+        jc.simulate_batch(lat, gamma[None], prm, slots=2)
+    with pytest.raises(ValueError, match="slots needs machine=True"):
+        jc.Runner(lat, gamma[None], prm, batched=True, machine=True, slots=0)
     with pytest.raises(ValueError, match="machine must be a bool or one of"):
         jc.Runner(lat, gamma[None], prm, batched=True, machine="threads")
     with pytest.raises(ValueError, match="shard=True"):

@@ -27,8 +27,8 @@ from .disorder import check_gamma, warn_gamma_range
 from .initial import check_initial_phi, start_index
 from .lanes import cpu_cores, run_to_end
 from .lattice import TriangularLattice, check_run_memory
-from .machine import TRANSITIONS, compiled_machine
-from .options import RelaxOptions, RunOptions, relax_options_of, run_options_of
+from .machine import TRANSITIONS, LaneSlots, compiled_machine
+from .options import RUN_ARGS_DOC, RelaxOptions, RunOptions, relax_options_of, run_options_of
 from .params import Params
 from .results import ResumePoint, SimulationResult, Snapshot, make_result, versions
 from .schema import COLUMNS, STOP_REASONS
@@ -134,7 +134,8 @@ class Runner:
         initial_phi=None,
         p_start=None,
         relax_options: RelaxOptions | None = None,
-        machine: bool = False,
+        machine: bool | str = False,
+        slots: int | None = None,
         **run_kwargs,
     ):
         require_x64()
@@ -142,6 +143,9 @@ class Runner:
             raise ValueError(f"machine must be a bool or one of {TRANSITIONS}, got {machine!r}")
         if machine and not batched:
             raise ValueError("machine=True runs batched lanes: pass batched=True")
+        bad = isinstance(slots, bool) or not isinstance(slots, (int, np.integer)) or slots < 1
+        if slots is not None and (not machine or bad):
+            raise ValueError(f"slots needs machine=True and an integer >= 1, got {slots!r}")
         if machine and shard:
             raise ValueError("machine=True runs on one device: shard=True is for vmapped lanes")
         opts = run_options_of(options, run_kwargs)
@@ -230,6 +234,11 @@ class Runner:
             if not self.batched:
                 state = jax.tree_util.tree_map(lambda x: x[0], state)
             if self.machine:
+                k = self.B if slots is None else min(int(slots), self.B)
+                self._slots = LaneSlots(
+                    lattice, self.relax_options, opts.p_search, state, self._gamma_in, k
+                )
+                state, self._gamma_in = self._slots.first()
                 state = machine_start(state, self._gamma_in, params)
             self.state = state
         else:
@@ -304,6 +313,8 @@ class Runner:
             return []
         new_state, rec = self._step(self.state, self._gamma_in, self.params, self.stops)
         rec = jax.device_get(rec)
+        if self.machine:
+            rec = self._slots.run_record(rec, self._done)
         if not self.batched:
             rec = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], rec)
         lanes = [b for b in range(self.B) if self.stop_override[b] is None]
@@ -341,6 +352,13 @@ class Runner:
                 self.snapshots[b].append(snap)
             out.append(NewEvent(b, k - 1, r, snap))
         self._done = np.atleast_1d(np.asarray(rec.done)).copy()
+        if self.machine:
+            ended = [
+                bool(self._done[b]) or self.stop_override[b] is not None for b in range(self.B)
+            ]
+            self.state, self._gamma_in = self._slots.refill(
+                self.state, self._gamma_in, ended, self.params
+            )
         return out
 
     def _nonconv_msg(self, b, k, r):
@@ -355,7 +373,7 @@ class Runner:
     @property
     def _event_state(self) -> InvasionState:
         # The lanes at their last event boundary (the machine also holds events in progress).
-        return self.state.event if self.machine else self.state
+        return self._slots.event_states(self.state.event) if self.machine else self.state
 
     def lane_state(self, lane: int = 0) -> InvasionState:
         """The lane's current :class:`InvasionState` as NumPy values."""
@@ -478,42 +496,6 @@ def progress_fields(r, params) -> dict:
     )
 
 
-_DOC_ARGS = """
-    Args:
-      lattice: :class:`TriangularLattice`.
-      gamma: drying resistances, see :func:`~jaxcrack.random_gamma`.
-      params: concrete :class:`Params`.
-      stop_depth: stop once ``X_max >= stop_depth`` (a fraction of H in ``(0, 1]``).
-      stop_dry_fraction: stop once the dry fraction reaches this value.
-      max_events: stop after this many flips.
-      p_max: stop when p would exceed it. Default ``p_onset + 20 dgamma``, past which even a
-        rigid lattice has dried every reachable cell.
-      solver, gtol, maxiter: relaxation options, see :func:`~jaxcrack.relax`.
-      snapshot_every: keep ``(u, phi, p)`` every this many events (the final state is always
-        kept).
-      on_nonconvergence: ``"warn"`` (default; recorded on the event and warned), ``"raise"``
-        (:class:`NonConvergenceError`) or ``"stop"`` (end the run, stop_reason
-        ``"nonconverged"``).
-      progress: show a tqdm bar (default: when stderr is a terminal).
-      start: ``"onset"`` (default) starts one grid step below the analytic onset of
-        eq. (air invasion condition) from the exact uniaxial state; ``"zero"`` steps from
-        ``p = 0``. Both give the same run.
-      initial_phi: ``(M,)`` 0/1 mask of cells dry from the start, e.g. an initial crack
-        (:func:`~jaxcrack.initial_crack`; paper, Sec. V C). Needs ``start="zero"``
-        and an explicit ``p_max``; the hardness condition is then not enforced, since a dry
-        region can grow where the first invasion cannot happen. Default: all wet.
-      p_start: with ``initial_phi`` only: relax the undeformed lattice at this pressure
-        (rounded down to the grid ``n dp``, as ``p_max`` is) and go on from there; default 0.
-        With ``p_max`` equal to it the run stays at one pressure: it ends once no interface
-        cell is unstable there.
-      p_search: ``"step"`` (default) relaxes at every grid pressure on the way to the next
-        event; ``"bisect"`` tries ``k + 1, k + 2, k + 4, ...`` grid steps and bisects, so a gap
-        of ``n`` grid steps costs about ``2 log2 n`` relaxations. It finds the same first
-        unstable grid pressure where the margins grow with ``p`` at fixed phi (tested against
-        stepping), and pays where events are many grid steps apart (a fine ``dp``).
-"""
-
-
 def simulate(
     lattice,
     gamma,
@@ -578,6 +560,7 @@ def simulate_batch(
     p_search=_DEFAULTS.p_search,
     lanes="vmap",
     workers=None,
+    slots=None,
 ):
     """Run ``B`` lanes (one per row of ``gammas`` ``(B, M)``), all with the same ``params``
     and options. Each lane stops on its own condition. Returns a list of ``B``
@@ -604,7 +587,9 @@ def simulate_batch(
     This works for the L-BFGS first stage of ``"lbfgs"``, ``"plbfgs"``, ``"plbfgs-strip"``
     and ``"auto"``. The other solvers run each lane's event whole, one lane after another. It
     runs on one device and is meant for GPUs: on a CPU a vmapped trip costs as much as its
-    lanes run one by one (docs/benchmarks.md, "Lanes as a per-lane state machine").
+    lanes run one by one (docs/benchmarks.md, "Lanes as a per-lane state machine"). ``slots``
+    (``lanes="machine"`` only; default ``B``): how many lanes run at once; a lane whose run
+    has ended takes the next run, so an ensemble larger than the batch keeps every lane busy.
     """
     require_x64()
     if lanes not in LANE_MODES:
@@ -614,6 +599,8 @@ def simulate_batch(
             raise ValueError("workers is for lanes='threads' only")
         if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
             raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    if slots is not None and lanes != "machine":
+        raise ValueError("slots is for lanes='machine' only")
     if lanes != "vmap" and shard:
         raise ValueError("shard=True splits vmapped lanes over devices: use lanes='vmap'")
     options = RunOptions(
@@ -637,9 +624,9 @@ def simulate_batch(
         shard=shard,
         initial_phi=initial_phi,
         p_start=p_start,
-        **({"machine": True} if lanes == "machine" else {}),
+        **({"machine": True, "slots": slots} if lanes == "machine" else {}),
     )
 
 
-simulate.__doc__ += _DOC_ARGS
-simulate_batch.__doc__ += _DOC_ARGS
+simulate.__doc__ += RUN_ARGS_DOC
+simulate_batch.__doc__ += RUN_ARGS_DOC

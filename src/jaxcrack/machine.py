@@ -39,6 +39,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from . import precond
@@ -86,6 +87,8 @@ __all__ = [
     "start",
     "machine_step",
     "compiled_machine",
+    "compiled_refill",
+    "LaneSlots",
 ]
 
 
@@ -458,3 +461,94 @@ def compiled_machine(lattice, options: RelaxOptions, p_search: str = "step", tra
         )
     )
     return start_fn, step_fn
+
+
+@functools.cache
+def compiled_refill(lattice, options: RelaxOptions, p_search: str = "step"):
+    """``(m, slot, event, gamma, params) -> m`` jitted (cached): lane ``slot`` of ``m`` starts
+    afresh at the event boundary ``event`` (one lane, no lane axis) with ``gamma`` ``(M,)``."""
+
+    def refill(m, slot, event, gamma, params):
+        one = start(
+            lattice, options, jax.tree.map(lambda a: a[None], event), gamma[None], params, p_search
+        )
+        lanes = jax.tree.map(
+            lambda a, r: a.at[slot].set(r[0]), m._replace(stats=()), one._replace(stats=())
+        )
+        return lanes._replace(stats=m.stats)
+
+    return jax.jit(refill)
+
+
+class LaneSlots:
+    """Host-side bookkeeping of a machine with fewer lanes (*slots*) than runs: each slot runs
+    one run at a time, and a slot whose run has ended takes the next run that has not started,
+    so that a large ensemble keeps every slot busy until its last runs (not built into the
+    compiled program: a slot is refilled between two calls).
+
+    ``pending``: the start states of all ``B`` runs (lane axis first); ``gamma`` ``(B, M)``;
+    ``k``: the slots. Run ``slot_run[s]`` is in slot ``s``.
+    """
+
+    def __init__(self, lattice, options, p_search, pending: InvasionState, gamma, k: int):
+        self.B, self.k = int(gamma.shape[0]), int(k)
+        self.pending = jax.device_get(pending)
+        self.gamma = gamma
+        self.slot_run = list(range(self.k))
+        self.next_run = self.k
+        self.final: dict[int, InvasionState] = {}
+        self._refill = compiled_refill(lattice, options, p_search)
+
+    def first(self):
+        """The start states and gammas of the first ``k`` runs (lane axis first)."""
+        rows = jax.tree.map(lambda a: jnp.asarray(a[: self.k]), self.pending)
+        return rows, self.gamma[: self.k]
+
+    def run_record(self, rec: StepRecord, done) -> StepRecord:
+        """A call's record per slot as a record per run (NumPy): runs not in a slot made no
+        flip, are finite, and keep their ``done``."""
+        out = {}
+        idx = np.asarray(self.slot_run)
+        for name, a in rec._asdict().items():
+            a = np.asarray(a)
+            full = np.repeat(a[:1], self.B)
+            full[idx] = a
+            out[name] = full
+        others = np.setdiff1d(np.arange(self.B), idx)
+        out["flipped"][others] = False
+        out["finite"][others] = True
+        out["done"][others] = np.asarray(done)[others]
+        return StepRecord(**out)
+
+    def event_states(self, event: InvasionState) -> InvasionState:
+        """Every run's state at its last event boundary (NumPy, lane axis first): from its slot,
+        from where it ended, or its start."""
+        ev = jax.device_get(event)
+        rows = []
+        for b in range(self.B):
+            if b in self.slot_run:
+                s = self.slot_run.index(b)
+                rows.append(jax.tree.map(lambda a, s=s: a[s], ev))
+            elif b in self.final:
+                rows.append(self.final[b])
+            else:
+                rows.append(jax.tree.map(lambda a, b=b: a[b], self.pending))
+        return jax.tree.map(lambda *xs: np.stack(xs), *rows)
+
+    def refill(self, m: MachineState, gamma_in, ended, params):
+        """Give each slot whose run has ended (``ended[b]`` per run) the next run: returns
+        ``(m, gamma_in)``."""
+        ev = None
+        for s, b in enumerate(self.slot_run):
+            if not ended[b] or self.next_run >= self.B:
+                continue
+            if ev is None:
+                ev = jax.device_get(m.event)
+            self.final[b] = jax.tree.map(lambda a, s=s: a[s], ev)
+            nb = self.next_run
+            self.next_run += 1
+            start_b = jax.tree.map(lambda a, nb=nb: jnp.asarray(a[nb]), self.pending)
+            m = self._refill(m, s, start_b, self.gamma[nb], params)
+            gamma_in = gamma_in.at[s].set(self.gamma[nb])
+            self.slot_run[s] = nb
+        return m, gamma_in

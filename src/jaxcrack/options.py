@@ -32,6 +32,7 @@ __all__ = [
     "RelaxOptions",
     "RunOptions",
     "run_options_of",
+    "RUN_ARGS_DOC",
     "relax_options_of",
     "RUN_OPTION_NAMES",
     "ON_NONCONVERGENCE",
@@ -275,3 +276,40 @@ def relax_options_of(opts: RunOptions, given) -> RelaxOptions:
             f"({given.solver!r}, {given.gtol!r}, {given.maxiter!r})"
         )
     return given
+
+
+# The Args section of the docstrings of simulate and simulate_batch (jaxcrack.invasion).
+RUN_ARGS_DOC = """
+    Args:
+      lattice: :class:`TriangularLattice`.
+      gamma: drying resistances, see :func:`~jaxcrack.random_gamma`.
+      params: concrete :class:`Params`.
+      stop_depth: stop once ``X_max >= stop_depth`` (a fraction of H in ``(0, 1]``).
+      stop_dry_fraction: stop once the dry fraction reaches this value.
+      max_events: stop after this many flips.
+      p_max: stop when p would exceed it. Default ``p_onset + 20 dgamma``, past which even a
+        rigid lattice has dried every reachable cell.
+      solver, gtol, maxiter: relaxation options, see :func:`~jaxcrack.relax`.
+      snapshot_every: keep ``(u, phi, p)`` every this many events (the final state is always
+        kept).
+      on_nonconvergence: ``"warn"`` (default; recorded on the event and warned), ``"raise"``
+        (:class:`NonConvergenceError`) or ``"stop"`` (end the run, stop_reason
+        ``"nonconverged"``).
+      progress: show a tqdm bar (default: when stderr is a terminal).
+      start: ``"onset"`` (default) starts one grid step below the analytic onset of
+        eq. (air invasion condition) from the exact uniaxial state; ``"zero"`` steps from
+        ``p = 0``. Both give the same run.
+      initial_phi: ``(M,)`` 0/1 mask of cells dry from the start, e.g. an initial crack
+        (:func:`~jaxcrack.initial_crack`; paper, Sec. V C). Needs ``start="zero"``
+        and an explicit ``p_max``; the hardness condition is then not enforced, since a dry
+        region can grow where the first invasion cannot happen. Default: all wet.
+      p_start: with ``initial_phi`` only: relax the undeformed lattice at this pressure
+        (rounded down to the grid ``n dp``, as ``p_max`` is) and go on from there; default 0.
+        With ``p_max`` equal to it the run stays at one pressure: it ends once no interface
+        cell is unstable there.
+      p_search: ``"step"`` (default) relaxes at every grid pressure on the way to the next
+        event; ``"bisect"`` tries ``k + 1, k + 2, k + 4, ...`` grid steps and bisects, so a gap
+        of ``n`` grid steps costs about ``2 log2 n`` relaxations. It finds the same first
+        unstable grid pressure where the margins grow with ``p`` at fixed phi (tested against
+        stepping), and pays where events are many grid steps apart (a fine ``dp``).
+"""
