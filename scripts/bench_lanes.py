@@ -97,6 +97,24 @@ def same_flips(a, b):
     return same, dm
 
 
+def parting(a, b):
+    """Where two runs first part: the event index, both runs' cells and margins there, and
+    whether both relaxations before it converged (``None`` where they do not part)."""
+    ea, eb = a.events, b.events
+    n = min(a.n_events, b.n_events)
+    key = lambda e: np.stack([e.cell[:n], e.dry[:n], e.p_index[:n]])  # noqa: E731
+    diff = np.flatnonzero(np.any(key(ea) != key(eb), axis=0))
+    if not diff.size:
+        return None if a.n_events == b.n_events else {"event": n}
+    k = int(diff[0])
+    return {
+        "event": k,
+        "cells": [int(ea.cell[k]), int(eb.cell[k])],
+        "margins": [float(ea.margin[k]), float(eb.margin[k])],
+        "converged_before": bool(ea.converged[:k].all() and eb.converged[:k].all()),
+    }
+
+
 def threaded(lat, gammas, prm, opts, workers):
     """``simulate_batch(..., lanes="threads")``: each lane a single-lane run on one of
     ``workers`` host threads; no lane waits for another, so its utilisation is 1 by
@@ -186,6 +204,8 @@ def main(argv=None):
                        machine_walls_s=[round(w, 2) for w in walls_m],
                        machine_over_serial=round(ratio, 3), **mstats,
                        machine_same_flips=sum(s for s, _ in cmp),
+                       machine_partings={b: parting(x, y) for b, (x, y) in
+                                         enumerate(zip(res, ref, strict=True)) if not cmp[b][0]},
                        machine_max_margin_diff=max(dms) if dms else None)  # fmt: skip
         rows.append(row)
         print(json.dumps(row), flush=True)
