@@ -231,11 +231,18 @@ def test_simulate_warns_for_gamma_outside_its_range():
 @pytest.mark.parametrize(
     "kw, want",
     [
-        (dict(lanes="processes"), "lanes must be one of ('vmap', 'threads'), got 'processes'"),
+        (
+            dict(lanes="processes"),
+            "lanes must be one of ('vmap', 'threads', 'machine'), got 'processes'",
+        ),
         (dict(lanes="threads", workers=0), "workers must be an integer >= 1, got 0"),
         (dict(lanes="threads", workers=True), "workers must be an integer >= 1, got True"),
         (dict(workers=2), "workers is for lanes='threads' only"),
         (dict(lanes="threads", shard=True), "use lanes='vmap'"),
+        (dict(lanes="machine", shard=True), "use lanes='vmap'"),
+        (dict(lanes="machine", workers=2), "workers is for lanes='threads' only"),
+        (dict(lanes="machine", slots=0), "slots needs machine=True and an integer >= 1"),
+        (dict(slots=2), "slots is for lanes='machine' only"),
     ],
 )
 def test_simulate_batch_lane_options_are_checked(kw, want):
