@@ -22,6 +22,7 @@ __all__ = [
     "lbfgs_init",
     "lbfgs_running",
     "lbfgs_iteration",
+    "not_descent",
     "lbfgs_direction",
     "lbfgs_update",
     "lbfgs_accept",
@@ -189,18 +190,26 @@ def lbfgs_iteration(
                         armijo_ftol=armijo_ftol)  # fmt: skip
 
 
-def lbfgs_direction(s: LBFGSState, memory: int = MEMORY, first_step: float = 1e-3, hinv=None,
-                    steepest_if=None):  # fmt: skip
+def not_descent(g, d):
+    """Whether ``d`` fails to be a descent direction at gradient ``g`` (``g . d`` not
+    negative, or not finite)."""
+    dphi0 = jnp.vdot(g, d)
+    return ~(dphi0 < 0) | ~jnp.isfinite(dphi0)
+
+
+def lbfgs_direction(
+    s: LBFGSState, memory: int = MEMORY, first_step: float = 1e-3, hinv=None, fallback=True
+):
     """The search direction from ``s`` and whether it is a fresh (steepest-descent) one:
-    ``(d (n,), fresh)``. ``steepest_if(bad, steepest, d, g)`` picks the preconditioned
-    steepest descent where the quasi-Newton direction does not descend (default
-    ``lax.cond``, which skips the extra preconditioner solve otherwise; a caller that vmaps
-    this function passes a choice made once for the whole batch)."""
+    ``(d (n,), fresh)``. Where the quasi-Newton direction does not descend
+    (:func:`not_descent`) it is replaced by steepest descent; with ``hinv`` that costs a
+    preconditioner solve, which ``lax.cond`` skips otherwise. ``fallback=False`` leaves that
+    replacement (with ``hinv``) to the caller: a caller that vmaps this function decides it
+    once for its whole batch, since a vmapped ``lax.cond`` would pay the solve on every lane."""
     # With no stored pairs the two-loop recursion already returns the preconditioned
     # steepest-descent direction; it is recomputed only if the quasi-Newton direction is not
     # a descent direction (rare).
     d = two_loop(s.g, s.S, s.Y, s.rho, s.count, memory, hinv)
-    dphi0 = jnp.vdot(s.g, d)
     gn = inf_norm(s.g)
 
     def steepest(g):
@@ -208,15 +217,12 @@ def lbfgs_direction(s: LBFGSState, memory: int = MEMORY, first_step: float = 1e-
             return -g * (first_step / jnp.where(gn > 0, gn, 1.0))
         return -hinv(g)
 
-    fresh = (s.count == 0) | ~(dphi0 < 0) | ~jnp.isfinite(dphi0)
+    bad = not_descent(s.g, d)
+    fresh = (s.count == 0) | bad
     if hinv is None:
         d = jnp.where(fresh, steepest(s.g), d)
-    else:
-        bad = ~(dphi0 < 0) | ~jnp.isfinite(dphi0)
-        if steepest_if is None:
-            d = lax.cond(bad, steepest, lambda g: d, s.g)
-        else:
-            d = steepest_if(bad, steepest, d, s.g)
+    elif fallback:
+        d = lax.cond(bad, steepest, lambda g: d, s.g)
     return d, fresh
 
 
@@ -229,17 +235,13 @@ def lbfgs_update(
     *,
     memory: int = MEMORY,
     armijo_ftol: float = 0.0,
-    active=True,
 ) -> LBFGSState:
-    """The line search along ``d`` from ``s`` and the history update. Where ``active`` is
-    false the iterate is returned as it is (the history rows are not copied)."""
-    vg_fn = value_and_grad_fn
+    """The line search along ``d`` from ``s`` and the history update."""
     dphi0 = jnp.vdot(s.g, d)
     search = wolfe_line_search(
-        vg_fn, grad_fn, s.x, d, dphi0, jnp.ones((), s.x.dtype), s.f, ftol=armijo_ftol,
-        active=active,
-    )  # fmt: skip
-    return lbfgs_accept(s, d, fresh, search, memory=memory, active=active)
+        value_and_grad_fn, grad_fn, s.x, d, dphi0, jnp.ones((), s.x.dtype), s.f, ftol=armijo_ftol
+    )
+    return lbfgs_accept(s, d, fresh, search, memory=memory)
 
 
 def lbfgs_accept(s: LBFGSState, d, fresh, search, *, memory: int = MEMORY, active=True):

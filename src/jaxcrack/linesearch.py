@@ -62,9 +62,7 @@ def derivative_line_search(grad_fn, x, d, dphi0, a0, c2=0.9, max_evals=30):
     return a, g, n, ok
 
 
-def wolfe_line_search(
-    vg_fn, grad_fn, x, d, dphi0, a0, f0, c2=0.9, max_evals=30, ftol=0.0, active=True
-):
+def wolfe_line_search(vg_fn, grad_fn, x, d, dphi0, a0, f0, c2=0.9, max_evals=30, ftol=0.0):
     """The strong-Wolfe search of :func:`derivative_line_search`, with (given
     ``vg_fn: x -> (J, g)`` and ``f0 = J(x)``) the sufficient-decrease test
 
@@ -78,10 +76,8 @@ def wolfe_line_search(
     ``max|grad|`` growing to 30-40. ``vg_fn = None`` gives the derivative-only search.
 
     Returns ``(a, J(x + a d) (f0 or 0 without vg_fn), g(x + a d), evaluations, success)``.
-    Where ``active`` is false the search evaluates nothing (a vmapped caller's idle lanes,
-    which would otherwise hold the batch's loop for as long as their own stale search runs).
     """
-    init = wolfe_init(x, dphi0, a0, f0, active)
+    init = wolfe_init(x, dphi0, a0, f0)
     s = lax.while_loop(
         lambda s: wolfe_running(s, max_evals),
         lambda s: wolfe_evaluate(s, vg_fn, grad_fn, x, d, dphi0, f0, c2, ftol),
@@ -90,7 +86,7 @@ def wolfe_line_search(
     return wolfe_result(s)
 
 
-def wolfe_init(x, dphi0, a0, f0, active=True) -> LineSearchState:
+def wolfe_init(x, dphi0, a0, f0) -> LineSearchState:
     """The state of :func:`wolfe_line_search` before its first evaluation (``f0`` ``None``
     without function values)."""
     inf = jnp.array(jnp.inf, dtype=x.dtype)
@@ -107,7 +103,7 @@ def wolfe_init(x, dphi0, a0, f0, active=True) -> LineSearchState:
         g_acc=jnp.zeros_like(x),
         f_acc=f0,
         a_acc=zero,
-        done=jnp.array(False) if active is True else ~active,
+        done=jnp.array(False),
         n=jnp.array(0),
     )
 

@@ -51,6 +51,7 @@ from .lbfgs import (
     lbfgs_info,
     lbfgs_init,
     lbfgs_running,
+    not_descent,
 )
 from .linesearch import (
     LineSearchState,
@@ -200,13 +201,11 @@ def _machine_fns(lattice, options: RelaxOptions, p_search: str):
         preconditioner solve on every lane, every iteration), and its line search."""
 
         def direction(r):
-            hinv = hinv_of(r.factor)
-            return lbfgs_direction(r.it, hinv=hinv, steepest_if=lambda bad, st, d, g: d)
+            return lbfgs_direction(r.it, hinv=hinv_of(r.factor), fallback=False)
 
         d, fresh = jax.vmap(direction)(relax)
         if stage.preconditioner is not None:
-            dphi0 = jax.vmap(jnp.vdot)(relax.it.g, d)
-            bad = go & (~(dphi0 < 0) | ~jnp.isfinite(dphi0))
+            bad = go & jax.vmap(not_descent)(relax.it.g, d)
 
             def steepest(d):
                 sd = jax.vmap(lambda r: -hinv_of(r.factor)(r.it.g))(relax)
