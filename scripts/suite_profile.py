@@ -50,7 +50,9 @@ def summarise(rows: list[dict]) -> dict:
     jax_s = ("trace_s", "lower_s", "compile_s")
     total = {k: sum(r[k] for r in rows) for k in ("wall_s", *jax_s)}
     total["tests"] = len(rows)
-    modules: dict = collections.defaultdict(lambda: {"tests": 0, "wall_s": 0.0, "jax_s": 0.0})
+    modules: dict = collections.defaultdict(
+        lambda: {"tests": 0, "wall_s": 0.0, "jax_s": 0.0, "workers": set()}
+    )
     programs: dict = collections.defaultdict(lambda: {"compiles": 0, "seconds": 0.0})
     by_hash: dict = collections.defaultdict(list)  # (worker, hash) -> seconds of each compile
     workers_of: dict = collections.defaultdict(set)
@@ -59,7 +61,7 @@ def summarise(rows: list[dict]) -> dict:
         m["tests"] += 1
         m["wall_s"] += r["wall_s"]
         m["jax_s"] += sum(r[k] for k in jax_s)
-        m.setdefault("workers", set()).add(r["worker"])
+        m["workers"].add(r["worker"])
         for name, secs, *h in r["compiles"]:
             programs[name]["compiles"] += 1
             programs[name]["seconds"] += secs
