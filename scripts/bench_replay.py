@@ -12,9 +12,17 @@ between is relaxed from the scaled state, as the stepping search of ``jaxcrack.s
 does, so with the run's own options the replay repeats the run's relaxations.
 
 Reported per spec: wall time (the first relaxation, which compiles, apart), evaluations,
-median evaluations per flip, unconverged relaxations, and per event (event, wall s,
-iterations, evaluations, max|grad|, converged). Each spec runs in this process one after
-another; run it pinned to one core.
+median evaluations per flip, unconverged relaxations, block-Cholesky factorisations (counted by
+a host callback around :func:`jaxcrack.blockchol.factorize`, so the count includes every
+stage), and per event (event, wall s, iterations, evaluations, factorisations, max|grad|,
+converged). For every spec after the first, each event also reports how far its relaxed state
+is from the first spec's: the largest difference of the margins of the wet interface cells
+(those decide the next flip; ``u`` itself is not unique where vertices touch only expanded dry
+cells), of ``J~``, and whether the next flip candidate is the same. Each spec runs in this
+process one after another; run it pinned to one core.
+
+The flips come from the newest checkpoint of ``--flips`` (default: RUN), or with ``--events``
+from a run's ``events.csv`` (it holds every event, also those after the newest checkpoint).
 
     python scripts/bench_replay.py RUNDIR --start 2281 --stop 2341 \\
         --solvers auto-current:crawl_refresh=0 auto-current --out replay.json
@@ -36,7 +44,10 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxcrack as jc  # noqa: E402
+from jaxcrack import blockchol  # noqa: E402
 from jaxcrack.checkpoints import list_checkpoints, read_checkpoint  # noqa: E402
+from jaxcrack.flip_rule import interface_masks, most_unstable  # noqa: E402
+from jaxcrack.mechanics import mechanical_energy  # noqa: E402
 from jaxcrack.rundir import lattice_from, params_from, read_manifest  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -54,13 +65,58 @@ def checkpoint_at(run: Path, n_events: int | None) -> dict:
     return read_checkpoint(found[n], read_manifest(run))
 
 
-def replay(run: Path, spec: str, start: dict, flips: dict, stop: int) -> dict:
+_FACTORISATIONS = [0]
+
+
+def _tick(_):
+    _FACTORISATIONS[0] += 1
+
+
+def _count_factorisations():
+    """Wrap ``blockchol.factorize`` (module attribute, looked up at trace time by the solvers)
+    so that every executed factorisation increments a host counter."""
+    inner = blockchol.factorize
+
+    def counted(lattice, k_elem, ridge):
+        f = inner(lattice, k_elem, ridge)
+        jax.debug.callback(_tick, f.G[0, 0, 0])
+        return f
+
+    blockchol.factorize = counted
+
+
+def flips_from_events(path: Path) -> dict:
+    """The flips of a run's ``events.csv`` in the checkpoint's field names."""
+    ev = np.genfromtxt(path, delimiter=",", names=True)
+    return dict(
+        event_cell=ev["cell"].astype(int),
+        event_dry=ev["dry"],
+        event_p_index=ev["p_index"].astype(int),
+    )
+
+
+def _compare(lat, prm, gamma, phi, p, u, u_ref) -> dict:
+    wet_if, _ = interface_masks(lat, jnp.asarray(phi))
+    wet_if = np.asarray(wet_if)
+    s, s_ref = (np.asarray(jc.margins(lat, v, p, gamma)) for v in (u, u_ref))
+    J = [float(mechanical_energy(lat, v, jnp.asarray(phi), p, prm)) for v in (u, u_ref)]
+    nxt = [int(most_unstable(lat, v, jnp.asarray(phi), p, gamma)[1]) for v in (u, u_ref)]
+    return dict(
+        wet_margin_diff=float(np.max(np.abs(s - s_ref)[wet_if])),
+        energy_diff=J[0] - J[1],
+        same_next_candidate=nxt[0] == nxt[1],
+    )
+
+
+def replay(run: Path, spec: str, start: dict, flips: dict, stop: int, ref=None) -> dict:
     m = read_manifest(run)
     lat, prm = lattice_from(m), params_from(m)
+    gamma = jnp.asarray(np.load(run / "gamma.npy"))
     ro = relax_options(spec)
     u, phi, k = jnp.asarray(start["u"]), np.array(start["phi"]), int(start["p_index"])
-    rows = []
+    rows, states = [], []
     for e in range(int(start["n_events"]), stop):
+        _FACTORISATIONS[0] = 0
         t = time.perf_counter()
         evals, ok = 0, True
         for kk in range(k + 1, int(flips["event_p_index"][e]) + 1):
@@ -70,17 +126,21 @@ def replay(run: Path, spec: str, start: dict, flips: dict, stop: int) -> dict:
         phi[int(flips["event_cell"][e])] = float(flips["event_dry"][e])
         u, info = jc.relax(lat, u, jnp.asarray(phi), k * prm.dp, prm, options=ro)
         jax.block_until_ready(u)
-        rows.append(
-            dict(
-                event=e,
-                wall_s=time.perf_counter() - t,
-                iterations=int(info.iterations),
-                grad_evals=int(info.grad_evals),
-                p_step_grad_evals=evals,
-                grad_norm=float(info.grad_norm),
-                converged=bool(info.converged) and ok,
-            )
+        jax.effects_barrier()
+        row = dict(
+            event=e,
+            wall_s=time.perf_counter() - t,
+            iterations=int(info.iterations),
+            grad_evals=int(info.grad_evals),
+            p_step_grad_evals=evals,
+            factorisations=_FACTORISATIONS[0],
+            grad_norm=float(info.grad_norm),
+            converged=bool(info.converged) and ok,
         )
+        if ref is not None:
+            row.update(_compare(lat, prm, gamma, phi, k * prm.dp, u, ref[len(rows)]))
+        rows.append(row)
+        states.append(u)
     wall = np.array([r["wall_s"] for r in rows])
     ge = np.array([r["grad_evals"] + r["p_step_grad_evals"] for r in rows])
     return dict(
@@ -89,9 +149,10 @@ def replay(run: Path, spec: str, start: dict, flips: dict, stop: int) -> dict:
         wall_after_first_s=float(wall[1:].sum()),
         grad_evals=int(ge.sum()),
         median_grad_evals=float(np.median(ge)),
+        factorisations=int(sum(r["factorisations"] for r in rows[1:])),
         nonconverged=[(r["event"], r["grad_norm"]) for r in rows if not r["converged"]],
         rows=rows,
-    )
+    ), states
 
 
 def main(argv=None):
@@ -105,19 +166,28 @@ def main(argv=None):
         default=None,
         help="run dir whose newest checkpoint holds the flips (default: RUN)",
     )
+    ap.add_argument(
+        "--events", type=Path, default=None, help="take the flips from this events.csv instead"
+    )
     ap.add_argument("--solvers", nargs="+", default=["auto-current"])
     ap.add_argument("--out", type=Path, default=Path("replay.json"))
     args = ap.parse_args(argv)
     for s in args.solvers:
         relax_options(s)  # a bad spec fails before any run
     start = checkpoint_at(args.run, args.start)
-    flips = checkpoint_at(args.flips or args.run, None)
+    if args.events is not None:
+        flips = flips_from_events(args.events)
+    else:
+        flips = checkpoint_at(args.flips or args.run, None)
     n_flips = len(flips["event_cell"])
     if not int(start["n_events"]) < args.stop <= n_flips:
         raise SystemExit(f"--stop must lie in ({int(start['n_events'])}, {n_flips}]")
     out = dict(run=str(args.run), start=int(start["n_events"]), stop=args.stop, runs={})
+    _count_factorisations()
+    ref = None
     for s in args.solvers:
-        out["runs"][s] = replay(args.run, s, start, flips, args.stop)
+        out["runs"][s], states = replay(args.run, s, start, flips, args.stop, ref)
+        ref = states if ref is None else ref
         short = {k: v for k, v in out["runs"][s].items() if k != "rows"}
         print(f"{s}: {json.dumps(short)}", flush=True)
         args.out.write_text(json.dumps(out, indent=1) + "\n")

@@ -207,9 +207,10 @@ def test_bench_lanes_and_p_search_scripts(tmp_path):
 
 
 def test_bench_replay_repeats_the_runs_relaxations(tmp_path):
-    """scripts/bench_replay.py imposes a run's flips from one of its checkpoints: with the
-    run's own solver it repeats the run's relaxations, evaluation for evaluation, pressure
-    steps included."""
+    """scripts/bench_replay.py imposes a run's flips from one of its checkpoints (or from its
+    events.csv): with the run's own solver it repeats the run's relaxations, evaluation for
+    evaluation, pressure steps included; a second spec is compared with the first at every
+    event, and auto-current's factorisations are counted."""
     import importlib.util
 
     from jaxcrack.runloop import simulate_to_dir
@@ -249,6 +250,20 @@ def test_bench_replay_repeats_the_runs_relaxations(tmp_path):
     assert [r["p_step_grad_evals"] for r in rows] == ck["event_p_step_grad_evals"][2:6].tolist()
     assert sum(ck["event_p_steps"][2:6]) > 0  # the window has pressure steps to repeat
     assert out["runs"]["plbfgs"]["nonconverged"] == []
+    assert all(r["factorisations"] == 0 for r in rows)  # plbfgs never factors
+    out = mod.main(
+        [str(run), "--start", "2", "--stop", "6", "--events", str(run / "events.csv")]
+        + ["--solvers", "plbfgs", "auto-current", "--out", str(tmp_path / "replay2.json")]
+    )
+    assert [r["grad_evals"] for r in out["runs"]["plbfgs"]["rows"]] == [
+        r["grad_evals"] for r in rows
+    ]
+    other = out["runs"]["auto-current"]["rows"]
+    # Every auto-current relaxation factors its warm start's stiffness at least once.
+    assert all(r["factorisations"] >= 1 for r in other), other
+    for r in other:
+        assert r["converged"] and r["same_next_candidate"], r
+        assert r["wet_margin_diff"] <= 1e-10 and abs(r["energy_diff"]) <= 1e-12, r
 
 
 def test_bench_precond_reports_every_piece_and_the_two_solves_agree(tmp_path):

@@ -29,7 +29,13 @@ def _solve(lat, k, g):
 
 
 def _dense(lat, k):
-    """The assembled free-dof operator by a plain loop over cells (the reference)."""
+    """The assembled free-dof operator with the factorisation's ridge (the reference)."""
+    K = _assembled(lat, k)
+    return K + RIDGE * np.max(np.diag(K)) * np.eye(K.shape[0])
+
+
+def _assembled(lat, k):
+    """The assembled free-dof operator by a plain loop over cells, without a ridge."""
     nf = lat.num_free_vertices
     n = 2 * nf
     K = np.zeros((n, n))
@@ -40,7 +46,7 @@ def _dense(lat, k):
             for b, db in enumerate(dofs):
                 if da >= 0 and db >= 0:
                     K[da, db] += k[m, a, b]
-    return K + RIDGE * np.max(np.diag(K)) * np.eye(n)
+    return K
 
 
 def test_inverse_is_exact_on_a_periodic_lattice():
@@ -114,3 +120,71 @@ def test_refined_solve_solves_the_lightly_regularised_system():
         for z in (y, _solve(lat, k, g))
     )
     assert err <= 1e-8 and err < 1e-2 * err0, (err, err0)
+
+
+def _embed(lat, cell_vals, cells):
+    """Rank-one terms on the free dofs of ``cells``: values, dof indices (``n`` where fixed)."""
+    from jaxcrack.newton import cell_free_dofs
+
+    n = 2 * lat.num_free_vertices
+    dofs = cell_free_dofs(lat)[cells]
+    return np.where(dofs >= 0, cell_vals, 0.0), np.where(dofs >= 0, dofs, n).astype(np.int32)
+
+
+def test_woodbury_corrections_invert_the_corrected_operator():
+    """K0 plus signed rank-one terms (empty slots left over, one term and its negative that
+    cancel) is inverted exactly by the corrected factorisation."""
+    lat, prm, x = _state(5, 9)
+    k = jax.jit(hess_blocks(lat, prm))(x)
+    K0 = _dense(lat, k)
+    rng = np.random.default_rng(3)
+    cells = np.array([4, 17, 17, 30])
+    uval, uidx = _embed(lat, rng.normal(size=(4, 6)), cells)
+    sign = np.array([1.0, 1.0, -1.0, 1.0])
+    uval[2] = uval[1]  # the third term cancels the second
+    c = blockchol.corrected(blockchol.factorize(lat, k, RIDGE), x.shape[0], 8)
+    active = np.array([True, True, True, False])  # the fourth is not added
+    c = blockchol.add_corrections(lat, c, *map(jnp.asarray, (uval, uidx, sign, active)))
+    assert int(c.used) == 3
+    K = K0.copy()
+    for r in (0,):  # the others cancel or are inactive
+        v = np.zeros(x.shape[0] + 1)
+        np.add.at(v, uidx[r], uval[r])
+        K += np.outer(v[:-1], v[:-1])
+    g = rng.normal(size=x.shape[0])
+    y = np.asarray(blockchol.apply_corrected(lat, c, jnp.asarray(g)))
+    assert np.max(np.abs(K @ y - g)) <= 1e-11 * np.max(np.abs(g))
+
+
+def test_lowrank_refresh_equals_the_refactorised_operator():
+    """auto-current's low-rank rebuild: where the factorisation had zero blocks for a few cells
+    (expanded past the band then) that are now inside it, the corrected operator is the exact
+    inverse of the current stiffness (each cell's block has rank <= 3, so its three terms carry
+    it whole; the ridge stays that of the factorisation); where more cells changed than one
+    batch holds, it refactors at the state."""
+    from jaxcrack.relaxation import problem
+    from jaxcrack.solvers import LOWRANK_BATCH, _band_region, _refresh_lowrank
+
+    lat, prm, x = _state(5, 9)
+    pb = problem(lat, jnp.zeros(lat.num_cells), 1.0, prm)
+    slots = 3 * LOWRANK_BATCH
+    opts = jc.RelaxOptions("auto-current", crawl_lowrank=slots)
+    k = jax.jit(hess_blocks(lat, prm))(x)
+    g = np.random.default_rng(4).normal(size=x.shape[0])
+    refresh = jax.jit(lambda x, state: _refresh_lowrank(pb, x, opts, state))
+    for n_changed in (3, LOWRANK_BATCH + 1):
+        cells = np.arange(n_changed) * 7
+        k0 = k.at[cells].set(0.0)
+        r0 = _band_region(pb, x).at[cells].set(2)
+        f0 = blockchol.corrected(blockchol.factorize(lat, k0, RIDGE), x.shape[0], slots)
+        corr, k_now, _, done = refresh(x, (f0, k0, r0, jnp.zeros(lat.num_cells, bool)))
+        y = np.asarray(blockchol.apply_corrected(lat, corr, jnp.asarray(g)))
+        if n_changed <= LOWRANK_BATCH:
+            assert int(corr.used) == 3 * n_changed and int(done.sum()) == n_changed
+            K = _assembled(lat, k)
+            K += RIDGE * np.max(np.diag(_assembled(lat, k0))) * np.eye(K.shape[0])
+        else:
+            assert int(corr.used) == 0 and not bool(done.any())
+            np.testing.assert_array_equal(np.asarray(k_now), np.asarray(k))
+            K = _dense(lat, k)
+        assert np.max(np.abs(K @ y - g)) <= 1e-10 * np.max(np.abs(g)), n_changed

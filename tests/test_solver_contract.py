@@ -155,8 +155,26 @@ def test_tunables_are_fields_of_the_compile_key():
     for bad in (-1, 2.5, "10"):
         with pytest.raises(ValueError, match="crawl_refresh must be an integer >= 0"):
             jc.RelaxOptions(crawl_refresh=bad)
+        with pytest.raises(ValueError, match="crawl_lowrank must be an integer >= 0"):
+            jc.RelaxOptions(crawl_lowrank=bad)
     with pytest.raises(ValueError, match="solver must be one of"):
         jc.RelaxOptions("bfgs")
+
+
+def test_auto_current_with_lowrank_rebuilds_reaches_the_same_minimum():
+    """auto-current with crawl_lowrank (its rebuilds may keep the factorisation and add
+    rank-one terms, tests/test_blockchol.py) honours the contract and ends where the default
+    does: the same wet-cell margins, far below the 1e-6 between flips."""
+    base = jc.RelaxOptions("auto-current", GTOL, MAXITER)
+    for u0, phi, p, prm in STATES:
+        u_a, i_a = jc.relax(LAT, u0, phi, p, prm, options=base)
+        u_b, i_b = jc.relax(LAT, u0, phi, p, prm, options=base.replace(crawl_lowrank=24))
+        _check_info(i_b, u_b, phi, p, prm, u0)
+        assert bool(i_a.converged) and bool(i_b.converged)
+        wet = np.asarray(phi) == 0
+        s_a = np.asarray(jc.margins(LAT, u_a, p, jnp.ones(LAT.num_cells)))[wet]
+        s_b = np.asarray(jc.margins(LAT, u_b, p, jnp.ones(LAT.num_cells)))[wet]
+        np.testing.assert_allclose(s_b, s_a, rtol=0, atol=1e-10)
 
 
 def test_newton_linear_solvers_agree():

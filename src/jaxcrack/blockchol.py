@@ -40,6 +40,11 @@ __all__ = [
     "apply_inverse",
     "matvec",
     "refined_solve",
+    "Corrected",
+    "corrected",
+    "add_corrections",
+    "apply_corrected",
+    "CORRECTION_CHUNK",
 ]
 
 
@@ -224,3 +229,95 @@ def refined_solve(lattice: TriangularLattice, k_elem, g, ridge, factor_ridge, ma
     rz = jnp.vdot(r, z)
     x, *_ = lax.while_loop(cond, body, (x, r, z, z, rz, jnp.array(0)))
     return x
+
+
+# Slots of a Corrected operator are applied in chunks of this many; its capacity is a multiple.
+CORRECTION_CHUNK = 12
+
+
+class Corrected(NamedTuple):
+    """A factorisation of ``K0`` with up to ``R`` signed rank-one corrections,
+    ``K = K0 + sum_r sigma_r u_r u_r^T`` (``sigma_r = +-1``), inverted by the Woodbury
+    identity::
+
+        K^{-1} q = K0^{-1} q - W^T (diag(sigma) + U^T W^T)^{-1} W q,   W[r] = K0^{-1} u_r
+
+    factor: the :class:`BlockCholesky` of ``K0``; W ``(R, n)``; uval, uidx ``(R, 6)``: each
+    ``u_r`` by its values on at most 6 free dofs (index ``n``: none, so an empty slot is
+    ``u_r = 0`` and leaves ``sigma_r = 1`` in the capacitance matrix); sign ``(R,)``; cinv
+    ``(R, R)``: the inverse of the capacitance matrix; used: slots filled. Every shape is fixed
+    by ``R``, so adding corrections never retraces. The caller keeps ``K`` positive definite
+    (here: the corrections replace element blocks of ``K0`` by other PSD blocks)."""
+
+    factor: BlockCholesky
+    W: jax.Array
+    uval: jax.Array
+    uidx: jax.Array
+    sign: jax.Array
+    cinv: jax.Array
+    used: jax.Array
+
+
+def corrected(factor: BlockCholesky, n: int, capacity: int) -> Corrected:
+    """``factor`` with ``capacity`` empty correction slots (``n``: the number of free dofs),
+    rounded up to a multiple of :data:`CORRECTION_CHUNK`."""
+    dt = factor.Sinv.dtype
+    capacity = -(-capacity // CORRECTION_CHUNK) * CORRECTION_CHUNK
+    return Corrected(
+        factor,
+        jnp.zeros((capacity, n), dt),
+        jnp.zeros((capacity, 6), dt),
+        jnp.full((capacity, 6), n, jnp.int32),
+        jnp.ones((capacity,), dt),
+        jnp.eye(capacity, dtype=dt),
+        jnp.zeros((), jnp.int32),
+    )
+
+
+def add_corrections(
+    lattice: TriangularLattice, c: Corrected, uval, uidx, sign, active
+) -> Corrected:
+    """Add the rank-one terms ``sign (k,)``, ``uval, uidx (k, 6)`` where ``active (k,)`` into
+    the next free slots; the caller keeps ``used + sum(active) <= R``. Costs ``k`` solves with
+    ``K0``, batched into one pass over the factors (the solve is memory bound, so ``k`` columns
+    cost about one)."""
+    R, n = c.W.shape
+    uval = jnp.where(active[:, None], uval, 0.0)
+    uidx = jnp.where(active[:, None], uidx, n)
+    slot = c.used + jnp.cumsum(active).astype(c.used.dtype) - 1
+    slot = jnp.where(active, slot, R)  # out of range: dropped
+    dense = jnp.zeros((uval.shape[0], n), uval.dtype)
+    dense = dense.at[jnp.arange(uval.shape[0])[:, None], uidx].add(uval, mode="drop")
+    Wk = jax.vmap(lambda v: apply_inverse(lattice, c.factor, v))(dense)
+    W = c.W.at[slot].set(Wk, mode="drop")
+    uv = c.uval.at[slot].set(uval, mode="drop")
+    ui = c.uidx.at[slot].set(uidx, mode="drop")
+    sg = c.sign.at[slot].set(jnp.where(active, sign, 1.0), mode="drop")
+    # (U^T W^T)[r, s] = u_r . W[s]: gather W's columns at u_r's dofs
+    Wpad = jnp.concatenate([W, jnp.zeros((R, 1), W.dtype)], axis=1)
+    UW = jnp.einsum("rj,srj->rs", uv, Wpad[:, ui])
+    cap = jnp.diag(sg) + 0.5 * (UW + UW.T)
+    used = c.used + jnp.sum(active).astype(c.used.dtype)
+    return Corrected(c.factor, W, uv, ui, sg, jnp.linalg.inv(cap), used)
+
+
+def apply_corrected(lattice: TriangularLattice, c: Corrected, q):
+    """``K^{-1} q`` for the corrected operator of :class:`Corrected`. The Woodbury products
+    run over the filled slots only, :data:`CORRECTION_CHUNK` at a time (at 80x80 one ``(96,
+    n)`` product reads 10 MB, a third of the solve's own traffic, even with no slot filled)."""
+    R, n = c.W.shape
+    y = apply_inverse(lattice, c.factor, q)
+    chunks = (c.used + CORRECTION_CHUNK - 1) // CORRECTION_CHUNK
+
+    def rows(i):
+        return lax.dynamic_slice_in_dim(c.W, i * CORRECTION_CHUNK, CORRECTION_CHUNK, 0)
+
+    def project(i, t):
+        return lax.dynamic_update_slice_in_dim(t, rows(i) @ q, i * CORRECTION_CHUNK, 0)
+
+    z = c.cinv @ lax.fori_loop(0, chunks, project, jnp.zeros(R, q.dtype))
+
+    def lift(i, acc):
+        return acc + rows(i).T @ lax.dynamic_slice_in_dim(z, i * CORRECTION_CHUNK, CORRECTION_CHUNK)
+
+    return y - lax.fori_loop(0, chunks, lift, jnp.zeros(n, q.dtype))

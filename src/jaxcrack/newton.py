@@ -29,7 +29,13 @@ from jax import lax
 
 from .linesearch import derivative_line_search
 
-__all__ = ["trust_region_newton", "projected_newton", "element_hessians", "sparse_solve"]
+__all__ = [
+    "trust_region_newton",
+    "projected_newton",
+    "element_hessians",
+    "cell_free_dofs",
+    "sparse_solve",
+]
 
 
 class _CG(NamedTuple):
@@ -182,12 +188,18 @@ def trust_region_newton(grad_fn, x0, gtol, maxiter, hinv, *, max_cg: int = 200, 
 # --------------------------------------------------------------------------------------------
 
 
+def cell_free_dofs(lattice):
+    """The free dofs of each cell's 6 in the order of :func:`element_hessians`, ``-1`` where a
+    dof belongs to a fixed vertex: ``(M, 6)`` int."""
+    nf = lattice.num_free_vertices
+    dof = np.stack([2 * lattice.cells, 2 * lattice.cells + 1], axis=-1).reshape(-1, 6)
+    return np.where(np.repeat(lattice.cells < nf, 2, axis=1), dof, -1)
+
+
 def _free_dof_pattern(lattice):
     """COO pattern of the assembled free-dof Hessian: per cell the 36 ``(row, col)`` pairs of
     its 6x6 element block, ``-1`` where a dof belongs to a fixed vertex. ``(M, 36)`` each."""
-    nf = lattice.num_free_vertices
-    dof = np.stack([2 * lattice.cells, 2 * lattice.cells + 1], axis=-1).reshape(-1, 6)
-    dof = np.where(np.repeat(lattice.cells < nf, 2, axis=1), dof, -1)
+    dof = cell_free_dofs(lattice)
     rows = np.repeat(dof[:, :, None], 6, axis=2).reshape(-1, 36)
     cols = np.repeat(dof[:, None, :], 6, axis=1).reshape(-1, 36)
     return rows, cols

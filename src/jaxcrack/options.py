@@ -104,6 +104,12 @@ class RelaxOptions:
     current-stiffness preconditioner at the state reached after this many consecutive L-BFGS
     steps shorter than 1e-3 of the quasi-Newton step (``0``: only where the L-BFGS stalls, as
     before; docs/benchmarks.md, "Refreshing the current stiffness when L-BFGS crawls").
+    crawl_lowrank: ``"auto-current"``'s first and last stages keep their factorisation where
+    only cells that were expanded past the band of g when it was made (zero stiffness there)
+    have re-entered the band, and correct it by rank-one terms of their element blocks (at
+    most this many terms, 3 per cell; ``0``: refactor at every rebuild, as before;
+    docs/benchmarks.md, "Low-rank updates of the current stiffness"). Under ``vmap`` both
+    branches of the choice run, so it pays only in single-lane relaxations.
     """
 
     solver: str = "auto"
@@ -115,6 +121,7 @@ class RelaxOptions:
     stiffness_ridge: float = 1e-8
     linear_solver: str = "superlu"
     crawl_refresh: int = 10
+    crawl_lowrank: int = 0
 
     def __post_init__(self):
         if self.linear_solver not in LINEAR_SOLVERS:
@@ -136,6 +143,9 @@ class RelaxOptions:
         if not _is_int(self.crawl_refresh) or self.crawl_refresh < 0:
             raise ValueError(f"crawl_refresh must be an integer >= 0, got {self.crawl_refresh!r}")
         object.__setattr__(self, "crawl_refresh", int(self.crawl_refresh))
+        if not _is_int(self.crawl_lowrank) or self.crawl_lowrank < 0:
+            raise ValueError(f"crawl_lowrank must be an integer >= 0, got {self.crawl_lowrank!r}")
+        object.__setattr__(self, "crawl_lowrank", int(self.crawl_lowrank))
         if not isinstance(self.descent_line_search, bool):
             raise ValueError(
                 f"descent_line_search must be True or False, got {self.descent_line_search!r}"

@@ -39,8 +39,8 @@ from . import blockchol, precond
 from .adapters import jaxopt_minimize, optax_minimize
 from .contract import Problem, combine_info, inf_norm, relax_info
 from .lbfgs import lbfgs_minimize
-from .mechanics import free_to_full
-from .newton import element_hessians, projected_newton, trust_region_newton
+from .mechanics import free_to_full, volumetric_strain
+from .newton import cell_free_dofs, element_hessians, projected_newton, trust_region_newton
 from .options import SOLVERS, RelaxOptions
 
 __all__ = [
@@ -139,7 +139,7 @@ def current_preconditioner(pb: Problem, x, opts: RelaxOptions):
     return lambda q: blockchol.apply_inverse(pb.lattice, factor, q)
 
 
-def _current_descent(pb, x0, opts, previous, maxiter, crawl=0):
+def _current_descent(pb, x0, opts, previous, maxiter, crawl=0, lowrank=0):
     """L-BFGS whose initial inverse Hessian is the exact inverse of the current stiffness
     (DESIGN.md section 3: the operator that pays is the current one), built at the warm start
     and rebuilt at the state reached whenever the L-BFGS stalls (a failed line search from a
@@ -153,7 +153,16 @@ def _current_descent(pb, x0, opts, previous, maxiter, crawl=0):
     along them and every line search cuts the step to 1e-8-1e-6 (80x80, Fig. 2 parameters,
     dry fraction 0.18: 1000 iterations without converging). A round that ends so counts as
     progress where it lowered J~ (every step is a descent step), since max|grad| need not
-    fall while crawling."""
+    fall while crawling.
+
+    ``lowrank > 0`` (static) keeps the factorisation where only such cells changed: each cell
+    that has entered the band since the factorisation adds its element block now (rank <= 3)
+    as rank-one terms, inverted by the Woodbury identity (:class:`jaxcrack.blockchol.Corrected`,
+    ``lowrank`` slots; one batched solve per rebuild instead of a factorisation), and the
+    operator is refactored only where no such cell entered, too many did, or the slots are
+    full (:func:`_refresh_lowrank`)."""
+    if lowrank:
+        return _current_descent_lowrank(pb, x0, opts, maxiter, crawl, lowrank)
 
     def cond(c):
         x, f, it, nge, gn, progress = c
@@ -186,6 +195,104 @@ def _current_descent(pb, x0, opts, previous, maxiter, crawl=0):
     f0 = pb.fun(x0) if crawl else jnp.zeros((), x0.dtype)
     c = (x0, f0, jnp.array(0), jnp.array(1 + value_evals), inf_norm(pb.grad_fn(x0)))
     x, _, it, nge, gn, _ = lax.while_loop(cond, body, c + (jnp.array(True),))
+    return x, relax_info(it, nge, gn, x, opts.gtol)
+
+
+# Cells corrected per refresh (static batch; more changed cells mean a refactorisation), and
+# rank-one terms per cell (the PSD element blocks of this energy have rank <= 3: the rigid
+# motions are their null space).
+LOWRANK_BATCH = 8
+LOWRANK_TERMS = 3
+
+
+def _band_region(pb, x):
+    """Per cell ``(M,)``: 0 compressed past the band of g (``b tr U < -1``), 1 inside it, 2
+    expanded past it (zero elastic energy)."""
+    s = pb.params.b * volumetric_strain(pb.lattice, free_to_full(pb.lattice, x))
+    return jnp.where(s < -1.0, 0, jnp.where(s > 1.0, 2, 1)).astype(jnp.int32)
+
+
+def _refresh_lowrank(pb, x, opts, state):
+    """The operator for the next round at ``x``. ``state = (Corrected, element blocks and
+    regions at the factorisation, corrected-cell mask)``: where at most
+    :data:`LOWRANK_BATCH` cells have changed region since the factorisation, each gets the
+    difference of its element block now and then (its :data:`LOWRANK_TERMS` largest
+    eigenpairs) as signed rank-one corrections; otherwise the operator is refactored at ``x``."""
+    corr, k0, r0, done = state
+    lat = pb.lattice
+    R, n = corr.W.shape
+    k = hess_blocks(lat, pb.params)(x)
+    r = _band_region(pb, x)
+    # Only cells that were expanded past the band at the factorisation (zero blocks in K0) and
+    # have re-entered it: the others' blocks change smoothly, and L-BFGS follows them.
+    changed = (r0 == 2) & (r != 2) & ~done
+    n_new = jnp.sum(changed)
+    fits = (n_new > 0) & (n_new <= LOWRANK_BATCH) & (corr.used + LOWRANK_TERMS * n_new <= R)
+
+    def add(_):
+        cells = jnp.argsort(~changed, stable=True)[:LOWRANK_BATCH]
+        lam, vec = jnp.linalg.eigh(k[cells] - k0[cells])
+        top = jnp.argsort(-jnp.abs(lam), axis=-1)[:, :LOWRANK_TERMS]
+        lam = jnp.take_along_axis(lam, top, axis=-1)
+        vec = jnp.take_along_axis(vec, top[:, None, :], axis=-1)
+        u = jnp.sqrt(jnp.abs(lam))[:, None, :] * vec  # (B, 6, T)
+        u = jnp.swapaxes(u, 1, 2).reshape(-1, 6)
+        dofs = jnp.repeat(jnp.asarray(cell_free_dofs(lat))[cells], LOWRANK_TERMS, axis=0)
+        u = jnp.where(dofs >= 0, u, 0.0)
+        dofs = jnp.where(dofs >= 0, dofs, n).astype(jnp.int32)
+        active = jnp.repeat(changed[cells], LOWRANK_TERMS) & (lam.reshape(-1) != 0)
+        c2 = blockchol.add_corrections(lat, corr, u, dofs, jnp.sign(lam).reshape(-1), active)
+        return c2, k0, r0, done | changed
+
+    def refactor(_):
+        f = blockchol.factorize(lat, k, opts.stiffness_ridge)
+        return blockchol.corrected(f, n, R), k, r, jnp.zeros_like(done)
+
+    return lax.cond(fits, add, refactor, None)
+
+
+def _current_descent_lowrank(pb, x0, opts, maxiter, crawl, lowrank):
+    lat = pb.lattice
+
+    def cond(c):
+        x, f, it, nge, gn, progress, _ = c
+        return (gn > opts.gtol) & jnp.isfinite(gn) & (it < maxiter) & progress
+
+    def body(c):
+        x, f, it, nge, gn, _, state = c
+        corr = state[0]
+        x2, info = lbfgs_minimize(
+            pb.grad_fn,
+            x,
+            opts.gtol,
+            maxiter - it,
+            hinv=lambda q: blockchol.apply_corrected(lat, corr, q),
+            value_and_grad_fn=descent_value_and_grad(pb, opts),
+            armijo_ftol=opts.armijo_ftol,
+            crawl_limit=crawl,
+        )
+        progress = info.grad_norm < gn
+        f2 = f
+        if crawl:
+            f2 = pb.fun(x2)
+            progress = progress | (f2 < f)
+        x2 = jnp.where(progress, x2, x)
+        f2 = jnp.where(progress, f2, f)
+        gn2 = jnp.where(progress, info.grad_norm, gn) if crawl else jnp.minimum(info.grad_norm, gn)
+        it2 = it + info.iterations
+        more = (gn2 > opts.gtol) & (it2 < maxiter) & progress
+        state = lax.cond(more, lambda s: _refresh_lowrank(pb, x2, opts, s), lambda s: s, state)
+        return x2, f2, it2, nge + info.grad_evals + value_evals, gn2, progress, state
+
+    value_evals = 1 if crawl else 0
+    f0 = pb.fun(x0) if crawl else jnp.zeros((), x0.dtype)
+    k0 = hess_blocks(lat, pb.params)(x0)
+    corr = blockchol.corrected(
+        blockchol.factorize(lat, k0, opts.stiffness_ridge), x0.shape[0], lowrank
+    )
+    state = (corr, k0, _band_region(pb, x0), jnp.zeros(lat.cells.shape[0], bool))
+    c = (x0, f0, jnp.array(0), jnp.array(1 + value_evals), inf_norm(pb.grad_fn(x0)))
+    x, _, it, nge, gn, _, _ = lax.while_loop(cond, body, c + (jnp.array(True), state))
     return x, relax_info(it, nge, gn, x, opts.gtol)
 
 
@@ -318,7 +425,13 @@ def _auto_current_continue(pb, x0, opts, previous):
     Fig. 2 run (dry fraction 0.19) the uniform continuation ended at max|grad| 1.9e-5 after
     the whole 20000-iteration budget, and this stage converged after 2911 iterations in all."""
     return _current_descent(
-        pb, x0, opts, previous, _rest_of_budget(opts, previous), opts.crawl_refresh
+        pb,
+        x0,
+        opts,
+        previous,
+        _rest_of_budget(opts, previous),
+        opts.crawl_refresh,
+        opts.crawl_lowrank,
     )
 
 
@@ -329,7 +442,13 @@ _AUTO = fallback(_auto_descent, _AUTO_REST)
 
 def _auto_current_descent(pb, x0, opts, previous):
     return _current_descent(
-        pb, x0, opts, previous, min(opts.auto_switch, opts.iteration_cap), opts.crawl_refresh
+        pb,
+        x0,
+        opts,
+        previous,
+        min(opts.auto_switch, opts.iteration_cap),
+        opts.crawl_refresh,
+        opts.crawl_lowrank,
     )
 
 
