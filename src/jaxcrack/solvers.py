@@ -139,6 +139,31 @@ def current_preconditioner(pb: Problem, x, opts: RelaxOptions):
     return lambda q: blockchol.apply_inverse(pb.lattice, factor, q)
 
 
+def _descent_round(pb, x, f, gn, opts, hinv, maxiter, crawl):
+    """One round of :func:`_current_descent`: L-BFGS from ``x`` (``J~ = f`` where ``crawl``,
+    ``max|grad| = gn``) with the operator ``hinv``; returns the state kept, its ``J~`` and
+    ``max|grad|``, whether the round made progress, and the round's info."""
+    x2, info = lbfgs_minimize(
+        pb.grad_fn,
+        x,
+        opts.gtol,
+        maxiter,
+        hinv=hinv,
+        value_and_grad_fn=descent_value_and_grad(pb, opts),
+        armijo_ftol=opts.armijo_ftol,
+        crawl_limit=crawl,
+    )
+    progress = info.grad_norm < gn
+    f2 = f
+    if crawl:
+        f2 = pb.fun(x2)
+        progress = progress | (f2 < f)
+    x2 = jnp.where(progress, x2, x)
+    f2 = jnp.where(progress, f2, f)
+    gn2 = jnp.where(progress, info.grad_norm, gn) if crawl else jnp.minimum(info.grad_norm, gn)
+    return x2, f2, gn2, progress, info
+
+
 def _current_descent(pb, x0, opts, previous, maxiter, crawl=0, lowrank=0):
     """L-BFGS whose initial inverse Hessian is the exact inverse of the current stiffness
     (DESIGN.md section 3: the operator that pays is the current one), built at the warm start
@@ -170,24 +195,8 @@ def _current_descent(pb, x0, opts, previous, maxiter, crawl=0, lowrank=0):
 
     def body(c):
         x, f, it, nge, gn, _ = c
-        x2, info = lbfgs_minimize(
-            pb.grad_fn,
-            x,
-            opts.gtol,
-            maxiter - it,
-            hinv=current_preconditioner(pb, x, opts),
-            value_and_grad_fn=descent_value_and_grad(pb, opts),
-            armijo_ftol=opts.armijo_ftol,
-            crawl_limit=crawl,
-        )
-        progress = info.grad_norm < gn
-        f2 = f
-        if crawl:
-            f2 = pb.fun(x2)
-            progress = progress | (f2 < f)
-        x2 = jnp.where(progress, x2, x)
-        f2 = jnp.where(progress, f2, f)
-        gn2 = jnp.where(progress, info.grad_norm, gn) if crawl else jnp.minimum(info.grad_norm, gn)
+        hinv = current_preconditioner(pb, x, opts)
+        x2, f2, gn2, progress, info = _descent_round(pb, x, f, gn, opts, hinv, maxiter - it, crawl)
         return x2, f2, it + info.iterations, nge + info.grad_evals + value_evals, gn2, progress
 
     # With crawl, each round's progress test evaluates J~ once more (counted as an evaluation).
@@ -261,24 +270,11 @@ def _current_descent_lowrank(pb, x0, opts, maxiter, crawl, lowrank):
     def body(c):
         x, f, it, nge, gn, _, state = c
         corr = state[0]
-        x2, info = lbfgs_minimize(
-            pb.grad_fn,
-            x,
-            opts.gtol,
-            maxiter - it,
-            hinv=lambda q: blockchol.apply_corrected(lat, corr, q),
-            value_and_grad_fn=descent_value_and_grad(pb, opts),
-            armijo_ftol=opts.armijo_ftol,
-            crawl_limit=crawl,
-        )
-        progress = info.grad_norm < gn
-        f2 = f
-        if crawl:
-            f2 = pb.fun(x2)
-            progress = progress | (f2 < f)
-        x2 = jnp.where(progress, x2, x)
-        f2 = jnp.where(progress, f2, f)
-        gn2 = jnp.where(progress, info.grad_norm, gn) if crawl else jnp.minimum(info.grad_norm, gn)
+
+        def hinv(q):
+            return blockchol.apply_corrected(lat, corr, q)
+
+        x2, f2, gn2, progress, info = _descent_round(pb, x, f, gn, opts, hinv, maxiter - it, crawl)
         it2 = it + info.iterations
         more = (gn2 > opts.gtol) & (it2 < maxiter) & progress
         state = lax.cond(more, lambda s: _refresh_lowrank(pb, x2, opts, s), lambda s: s, state)
