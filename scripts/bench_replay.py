@@ -39,6 +39,12 @@ from pathlib import Path
 import jax
 
 jax.config.update("jax_enable_x64", True)
+# The Newton stages call SciPy through jax.pure_callback, and this harness adds a debug callback
+# around every factorisation. With the CPU client's asynchronous dispatch, a second spec's
+# program in the same process hung at 0 % CPU inside the SuperLU callback, on the conversion of
+# its argument (80x80, auto-current then auto-current:crawl_lowrank=96; the known class of
+# jax-ml/jax#25861); run inline, it finishes. Walls are comparable only within this setting.
+jax.config.update("jax_cpu_enable_async_dispatch", False)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
