@@ -223,10 +223,11 @@ def _band_region(pb, x):
 
 def _refresh_lowrank(pb, x, opts, state):
     """The operator for the next round at ``x``. ``state = (Corrected, element blocks and
-    regions at the factorisation, corrected-cell mask)``: where at most
-    :data:`LOWRANK_BATCH` cells have changed region since the factorisation, each gets the
-    difference of its element block now and then (its :data:`LOWRANK_TERMS` largest
-    eigenpairs) as signed rank-one corrections; otherwise the operator is refactored at ``x``."""
+    regions at the factorisation, corrected-cell mask)``: where 1 to :data:`LOWRANK_BATCH`
+    cells that were expanded past the band of g at the factorisation (zero blocks there) have
+    re-entered it, and the slots hold them, each adds the difference of its element block now
+    and then (its :data:`LOWRANK_TERMS` largest eigenpairs) as signed rank-one corrections;
+    otherwise the operator is refactored at ``x``."""
     corr, k0, r0, done = state
     lat = pb.lattice
     R, n = corr.W.shape
