@@ -186,24 +186,40 @@ def _current_descent(pb, x0, opts, previous, maxiter, crawl=0, lowrank=0):
     ``lowrank`` slots; one batched solve per rebuild instead of a factorisation), and the
     operator is refactored only where no such cell entered, too many did, or the slots are
     full (:func:`_refresh_lowrank`)."""
+    lat = pb.lattice
     if lowrank:
-        return _current_descent_lowrank(pb, x0, opts, maxiter, crawl, lowrank)
+        k0 = hess_blocks(lat, pb.params)(x0)
+        f = blockchol.factorize(lat, k0, opts.stiffness_ridge)
+        corr = blockchol.corrected(f, x0.shape[0], lowrank)
+        state0 = (corr, k0, _band_region(pb, x0), jnp.zeros(lat.cells.shape[0], bool))
+    else:
+        state0 = ()
+
+    def operator(x, state):
+        if lowrank:
+            return lambda q: blockchol.apply_corrected(lat, state[0], q)
+        return current_preconditioner(pb, x, opts)
 
     def cond(c):
-        x, f, it, nge, gn, progress = c
+        x, f, it, nge, gn, progress, _ = c
         return (gn > opts.gtol) & jnp.isfinite(gn) & (it < maxiter) & progress
 
     def body(c):
-        x, f, it, nge, gn, _ = c
-        hinv = current_preconditioner(pb, x, opts)
+        x, f, it, nge, gn, _, state = c
+        hinv = operator(x, state)
         x2, f2, gn2, progress, info = _descent_round(pb, x, f, gn, opts, hinv, maxiter - it, crawl)
-        return x2, f2, it + info.iterations, nge + info.grad_evals + value_evals, gn2, progress
+        it2 = it + info.iterations
+        if lowrank:
+            # The next round's operator, at the state it starts from (not built after the last).
+            more = (gn2 > opts.gtol) & (it2 < maxiter) & progress
+            state = lax.cond(more, lambda s: _refresh_lowrank(pb, x2, opts, s), lambda s: s, state)
+        return x2, f2, it2, nge + info.grad_evals + value_evals, gn2, progress, state
 
     # With crawl, each round's progress test evaluates J~ once more (counted as an evaluation).
     value_evals = 1 if crawl else 0
     f0 = pb.fun(x0) if crawl else jnp.zeros((), x0.dtype)
     c = (x0, f0, jnp.array(0), jnp.array(1 + value_evals), inf_norm(pb.grad_fn(x0)))
-    x, _, it, nge, gn, _ = lax.while_loop(cond, body, c + (jnp.array(True),))
+    x, _, it, nge, gn, _, _ = lax.while_loop(cond, body, c + (jnp.array(True), state0))
     return x, relax_info(it, nge, gn, x, opts.gtol)
 
 
@@ -259,38 +275,6 @@ def _refresh_lowrank(pb, x, opts, state):
         return blockchol.corrected(f, n, R), k, r, jnp.zeros_like(done)
 
     return lax.cond(fits, add, refactor, None)
-
-
-def _current_descent_lowrank(pb, x0, opts, maxiter, crawl, lowrank):
-    lat = pb.lattice
-
-    def cond(c):
-        x, f, it, nge, gn, progress, _ = c
-        return (gn > opts.gtol) & jnp.isfinite(gn) & (it < maxiter) & progress
-
-    def body(c):
-        x, f, it, nge, gn, _, state = c
-        corr = state[0]
-
-        def hinv(q):
-            return blockchol.apply_corrected(lat, corr, q)
-
-        x2, f2, gn2, progress, info = _descent_round(pb, x, f, gn, opts, hinv, maxiter - it, crawl)
-        it2 = it + info.iterations
-        more = (gn2 > opts.gtol) & (it2 < maxiter) & progress
-        state = lax.cond(more, lambda s: _refresh_lowrank(pb, x2, opts, s), lambda s: s, state)
-        return x2, f2, it2, nge + info.grad_evals + value_evals, gn2, progress, state
-
-    value_evals = 1 if crawl else 0
-    f0 = pb.fun(x0) if crawl else jnp.zeros((), x0.dtype)
-    k0 = hess_blocks(lat, pb.params)(x0)
-    corr = blockchol.corrected(
-        blockchol.factorize(lat, k0, opts.stiffness_ridge), x0.shape[0], lowrank
-    )
-    state = (corr, k0, _band_region(pb, x0), jnp.zeros(lat.cells.shape[0], bool))
-    c = (x0, f0, jnp.array(0), jnp.array(1 + value_evals), inf_norm(pb.grad_fn(x0)))
-    x, _, it, nge, gn, _, _ = lax.while_loop(cond, body, c + (jnp.array(True), state))
-    return x, relax_info(it, nge, gn, x, opts.gtol)
 
 
 def _plbfgs_restart(pb, x0, opts):
