@@ -157,6 +157,9 @@ def test_tunables_are_fields_of_the_compile_key():
             jc.RelaxOptions(crawl_refresh=bad)
         with pytest.raises(ValueError, match="crawl_lowrank must be an integer >= 0"):
             jc.RelaxOptions(crawl_lowrank=bad)
+    for bad in (0, -1, 2.5, "3"):
+        with pytest.raises(ValueError, match="crawl_patience must be an integer >= 1"):
+            jc.RelaxOptions(crawl_patience=bad)
     with pytest.raises(ValueError, match="solver must be one of"):
         jc.RelaxOptions("bfgs")
 
@@ -175,6 +178,65 @@ def test_auto_current_with_lowrank_rebuilds_reaches_the_same_minimum():
         s_a = np.asarray(jc.margins(LAT, u_a, p, jnp.ones(LAT.num_cells)))[wet]
         s_b = np.asarray(jc.margins(LAT, u_b, p, jnp.ones(LAT.num_cells)))[wet]
         np.testing.assert_allclose(s_b, s_a, rtol=0, atol=1e-10)
+
+
+def test_auto_current_patience_changes_no_converged_relaxation():
+    """crawl_patience acts only where auto-current's last stage would stop unconverged: on
+    the contract's states, which converge, the default (3) gives the result of 1 (the old
+    rule) to the bit."""
+    base = jc.RelaxOptions("auto-current", GTOL, MAXITER)
+    assert base.crawl_patience == 3
+    for u0, phi, p, prm in STATES:
+        u_a, i_a = jc.relax(LAT, u0, phi, p, prm, options=base.replace(crawl_patience=1))
+        u_b, i_b = jc.relax(LAT, u0, phi, p, prm, options=base)
+        _check_info(i_b, u_b, phi, p, prm, u0)
+        assert bool(i_a.converged) and bool(i_b.converged)
+        np.testing.assert_array_equal(np.asarray(u_b), np.asarray(u_a))
+        assert int(i_b.iterations) == int(i_a.iterations)
+        assert int(i_b.grad_evals) == int(i_a.grad_evals)
+
+
+@pytest.mark.parametrize("patience", [1, 2, 4])
+def test_current_descent_patience_goes_on_from_where_a_failed_round_ended(monkeypatch, patience):
+    """The loop of solvers._current_descent with a stand-in round (each round moves its start
+    by 1 and spends 7 iterations; only rounds that start at 3 or beyond lower max|grad|, to
+    below gtol). Patience 1 stops after the first failed round and keeps the warm start, as
+    before; patience 2 stops after two failed rounds (from 0 and from 1) and still keeps the
+    warm start; patience 4 goes on from where each failed round ended and converges at 4."""
+    from jaxcrack import solvers
+    from jaxcrack.contract import relax_info
+    from jaxcrack.relaxation import problem
+
+    u0, phi, p, prm = STATES[0]
+    pb = problem(LAT, phi, p, prm)
+    x0 = jnp.zeros(2 * LAT.num_free_vertices)
+    starts = []
+
+    def fake_round(pb, x, f, gn, opts, hinv, maxiter, crawl, start=None):
+        s = x if start is None else start
+        jax.debug.callback(lambda v: starts.append(float(v)), s[0])
+        end = s + 1.0
+        progress = s[0] >= 3.0
+        gn_end = jnp.where(progress, 0.5 * GTOL, 2 * gn)
+        x2 = jnp.where(progress, end, x)
+        gn2 = jnp.where(progress, gn_end, gn)
+        info = relax_info(7, 9, gn_end, end, GTOL)
+        return x2, jnp.where(progress, f - 1.0, f), gn2, progress, info, (end, f)
+
+    monkeypatch.setattr(solvers, "_descent_round", fake_round)
+    opts = jc.RelaxOptions("auto-current", GTOL, 1000, crawl_patience=patience)
+    x, info = solvers._current_descent(pb, x0, opts, None, 1000, crawl=10, patience=patience)
+    if patience < 4:
+        assert starts == [float(k) for k in range(patience)]
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(x0))
+        assert not bool(info.converged)
+        assert int(info.iterations) == 7 * patience
+    else:
+        assert starts == [0.0, 1.0, 2.0, 3.0]
+        np.testing.assert_array_equal(np.asarray(x), np.full_like(np.asarray(x0), 4.0))
+        assert bool(info.converged) and int(info.iterations) == 28
+        # One evaluation at the start, J~ once there and once after each round.
+        assert int(info.grad_evals) == 2 + 4 * (9 + 1)
 
 
 def test_newton_linear_solvers_agree():

@@ -110,6 +110,13 @@ class RelaxOptions:
     most this many terms, 3 per cell; ``0``: refactor at every rebuild, as before;
     docs/benchmarks.md, "Low-rank updates of the current stiffness"). Under ``vmap`` both
     branches of the choice run, so it pays only in single-lane relaxations.
+    crawl_patience: ``"auto-current"``'s last stage stops after this many consecutive rounds
+    (one L-BFGS run between two rebuilds of the operator) that lower neither max|grad| nor
+    J~, going on from where each such round ended, and returns the last state that lowered
+    one (``1``: stop at the first such round, as before session 15). A relaxation that
+    converges with ``1`` is unchanged to the bit; one that ended unconverged at such a round
+    goes on (docs/benchmarks.md, "Unconverged late relaxations: patience in the last
+    stage").
     """
 
     solver: str = "auto"
@@ -122,6 +129,7 @@ class RelaxOptions:
     linear_solver: str = "superlu"
     crawl_refresh: int = 10
     crawl_lowrank: int = 0
+    crawl_patience: int = 3
 
     def __post_init__(self):
         if self.linear_solver not in LINEAR_SOLVERS:
@@ -146,6 +154,9 @@ class RelaxOptions:
         if not _is_int(self.crawl_lowrank) or self.crawl_lowrank < 0:
             raise ValueError(f"crawl_lowrank must be an integer >= 0, got {self.crawl_lowrank!r}")
         object.__setattr__(self, "crawl_lowrank", int(self.crawl_lowrank))
+        if not _is_int(self.crawl_patience) or self.crawl_patience < 1:
+            raise ValueError(f"crawl_patience must be an integer >= 1, got {self.crawl_patience!r}")
+        object.__setattr__(self, "crawl_patience", int(self.crawl_patience))
         if not isinstance(self.descent_line_search, bool):
             raise ValueError(
                 f"descent_line_search must be True or False, got {self.descent_line_search!r}"

@@ -139,13 +139,14 @@ def current_preconditioner(pb: Problem, x, opts: RelaxOptions):
     return lambda q: blockchol.apply_inverse(pb.lattice, factor, q)
 
 
-def _descent_round(pb, x, f, gn, opts, hinv, maxiter, crawl):
-    """One round of :func:`_current_descent`: L-BFGS from ``x`` (``J~ = f`` where ``crawl``,
-    ``max|grad| = gn``) with the operator ``hinv``; returns the state kept, its ``J~`` and
-    ``max|grad|``, whether the round made progress, and the round's info."""
+def _descent_round(pb, x, f, gn, opts, hinv, maxiter, crawl, start=None):
+    """One round of :func:`_current_descent`: L-BFGS from ``start`` (default ``x``) with the
+    operator ``hinv``, judged against the kept state ``x`` (``J~ = f`` where ``crawl``,
+    ``max|grad| = gn``); returns the state kept, its ``J~`` and ``max|grad|``, whether the
+    round made progress, the round's info, and where the round ended with its ``J~``."""
     x2, info = lbfgs_minimize(
         pb.grad_fn,
-        x,
+        x if start is None else start,
         opts.gtol,
         maxiter,
         hinv=hinv,
@@ -158,13 +159,14 @@ def _descent_round(pb, x, f, gn, opts, hinv, maxiter, crawl):
     if crawl:
         f2 = pb.fun(x2)
         progress = progress | (f2 < f)
+    end = (x2, f2)
     x2 = jnp.where(progress, x2, x)
     f2 = jnp.where(progress, f2, f)
     gn2 = jnp.where(progress, info.grad_norm, gn) if crawl else jnp.minimum(info.grad_norm, gn)
-    return x2, f2, gn2, progress, info
+    return x2, f2, gn2, progress, info, end
 
 
-def _current_descent(pb, x0, opts, previous, maxiter, crawl=0, lowrank=0):
+def _current_descent(pb, x0, opts, previous, maxiter, crawl=0, lowrank=0, patience=1):
     """L-BFGS whose initial inverse Hessian is the exact inverse of the current stiffness
     (DESIGN.md section 3: the operator that pays is the current one), built at the warm start
     and rebuilt at the state reached whenever the L-BFGS stalls (a failed line search from a
@@ -185,7 +187,13 @@ def _current_descent(pb, x0, opts, previous, maxiter, crawl=0, lowrank=0):
     as rank-one terms, inverted by the Woodbury identity (:class:`jaxcrack.blockchol.Corrected`,
     ``lowrank`` slots; one batched solve per rebuild instead of a factorisation), and the
     operator is refactored only where no such cell entered, too many did, or the slots are
-    full (:func:`_refresh_lowrank`)."""
+    full (:func:`_refresh_lowrank`).
+
+    ``patience > 1`` (static) stops only after that many consecutive rounds without progress
+    and starts each round where the last one ended; the state returned is the last one that
+    made progress. Late in a run J~ changes by less than its rounding over a crawling round
+    (80x80, Fig. 2 parameters, flip 3952: the last round moved ``u`` and left J~ equal to 16
+    digits), so one such round is not evidence of a minimum."""
     lat = pb.lattice
     if lowrank:
         k0 = hess_blocks(lat, pb.params)(x0)
@@ -201,25 +209,35 @@ def _current_descent(pb, x0, opts, previous, maxiter, crawl=0, lowrank=0):
         return current_preconditioner(pb, x, opts)
 
     def cond(c):
-        x, f, it, nge, gn, progress, _ = c
-        return (gn > opts.gtol) & jnp.isfinite(gn) & (it < maxiter) & progress
+        x, f, it, nge, gn, stale, _, _ = c
+        return (gn > opts.gtol) & jnp.isfinite(gn) & (it < maxiter) & (stale < patience)
 
     def body(c):
-        x, f, it, nge, gn, _, state = c
-        hinv = operator(x, state)
-        x2, f2, gn2, progress, info = _descent_round(pb, x, f, gn, opts, hinv, maxiter - it, crawl)
+        x, f, it, nge, gn, stale, state, cur = c
+        # With patience, the rounds go on from where the last one ended (``cur``), which may
+        # be past the kept state: a round that lowers neither max|grad| nor J~ measurably is
+        # not yet a reason to stop.
+        start = cur[0] if patience > 1 else None
+        hinv = operator(x if start is None else start, state)
+        x2, f2, gn2, progress, info, end = _descent_round(
+            pb, x, f, gn, opts, hinv, maxiter - it, crawl, start
+        )
+        cur = end if patience > 1 else ()
         it2 = it + info.iterations
+        stale = jnp.where(progress, 0, stale + 1)
         if lowrank:
             # The next round's operator, at the state it starts from (not built after the last).
-            more = (gn2 > opts.gtol) & (it2 < maxiter) & progress
-            state = lax.cond(more, lambda s: _refresh_lowrank(pb, x2, opts, s), lambda s: s, state)
-        return x2, f2, it2, nge + info.grad_evals + value_evals, gn2, progress, state
+            more = (gn2 > opts.gtol) & (it2 < maxiter) & (stale < patience)
+            at = end[0] if patience > 1 else x2
+            state = lax.cond(more, lambda s: _refresh_lowrank(pb, at, opts, s), lambda s: s, state)
+        return x2, f2, it2, nge + info.grad_evals + value_evals, gn2, stale, state, cur
 
     # With crawl, each round's progress test evaluates J~ once more (counted as an evaluation).
     value_evals = 1 if crawl else 0
     f0 = pb.fun(x0) if crawl else jnp.zeros((), x0.dtype)
     c = (x0, f0, jnp.array(0), jnp.array(1 + value_evals), inf_norm(pb.grad_fn(x0)))
-    x, _, it, nge, gn, _, _ = lax.while_loop(cond, body, c + (jnp.array(True), state0))
+    cur0 = (x0, f0) if patience > 1 else ()
+    x, _, it, nge, gn, _, _, _ = lax.while_loop(cond, body, c + (jnp.array(0), state0, cur0))
     return x, relax_info(it, nge, gn, x, opts.gtol)
 
 
@@ -404,7 +422,8 @@ def _auto_current_continue(pb, x0, opts, previous):
     where the L-BFGS stalls or crawls) for the rest of the budget, where ``auto`` goes on with
     the uniform operator. Late in a run that operator is a poor one: on event 2387 of the 80x80
     Fig. 2 run (dry fraction 0.19) the uniform continuation ended at max|grad| 1.9e-5 after
-    the whole 20000-iteration budget, and this stage converged after 2911 iterations in all."""
+    the whole 20000-iteration budget, and this stage converged after 2911 iterations in all.
+    It stops after ``opts.crawl_patience`` failed rounds in a row (nothing comes after it)."""
     return _current_descent(
         pb,
         x0,
@@ -413,6 +432,7 @@ def _auto_current_continue(pb, x0, opts, previous):
         _rest_of_budget(opts, previous),
         opts.crawl_refresh,
         opts.crawl_lowrank,
+        opts.crawl_patience,
     )
 
 
