@@ -80,3 +80,36 @@ def test_checks_do_not_break_transformations():
     assert np.isfinite(float(d))
     assert jax.jit(jc.analytic.onset_pressure)(1e4, 1e3, 1e-3).dtype == jnp.float64
     assert json.dumps(float(jax.jit(jc.c_of_L, static_argnums=0)(lat, gamma, 1e-3)[0]))
+
+
+SETUP_CODE = r"""
+import json
+import jax
+from jax._src import xla_bridge
+before = bool(xla_bridge._CPU_ENABLE_ASYNC_DISPATCH.value)
+from jaxcrack.cli import setup_process
+setup_process()
+import jax.numpy as jnp
+import jaxcrack as jc
+from jaxcrack import newton
+lat = jc.TriangularLattice(4, 4)
+g = jnp.ones(2 * lat.num_free_vertices)
+k = jnp.tile(jnp.eye(6), (lat.num_cells, 1, 1))
+x = jax.jit(lambda k, g: newton.sparse_solve(lat, k, g, 1e-10))(k, g)
+print(json.dumps({"before": before, "x64": bool(jax.config.read("jax_enable_x64")),
+                  "async": bool(xla_bridge._CPU_ENABLE_ASYNC_DISPATCH.value),
+                  "finite": bool(jnp.all(jnp.isfinite(x)))}))
+"""
+
+
+def test_processes_jaxcrack_owns_run_float64_without_cpu_async_dispatch():
+    """The CLI's set-up (also the sweep workers' and the reproduction scripts',
+    jaxcrack._checks.setup_process) turns x64 on and CPU async dispatch off before the first
+    computation (host callbacks: docs/benchmarks.md, "Host callbacks and CPU async
+    dispatch"), and the host SuperLU solve then runs under jit."""
+    out = subprocess.run(
+        [sys.executable, "-c", SETUP_CODE], capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 0, out.stderr
+    rep = json.loads(out.stdout.strip().splitlines()[-1])
+    assert rep == {"before": True, "x64": True, "async": False, "finite": True}

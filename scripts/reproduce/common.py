@@ -50,7 +50,9 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 
 import jax  # noqa: E402
 
-jax.config.update("jax_enable_x64", True)
+from jaxcrack._checks import setup_process  # noqa: E402
+
+setup_process()  # float64, and no CPU async dispatch (host callbacks; jaxcrack._checks)
 
 import numpy as np  # noqa: E402
 

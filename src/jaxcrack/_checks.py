@@ -9,7 +9,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-__all__ = ["require_x64", "is_concrete", "check_positive", "check_range"]
+__all__ = ["require_x64", "setup_process", "is_concrete", "check_positive", "check_range"]
 
 
 def require_x64() -> None:
@@ -29,6 +29,22 @@ def require_x64() -> None:
             "jaxcrack (or set JAX_ENABLE_X64=1). Flip decisions compare margins of ~1e-6, which "
             "float32 cannot resolve."
         )
+
+
+def setup_process() -> None:
+    """JAX settings for a process that jaxcrack owns (the command line, sweep workers, the
+    reproduction scripts): float64, and CPU computations dispatched synchronously.
+
+    The default solvers solve Newton's systems on the host through ``jax.pure_callback``
+    (:func:`jaxcrack.newton.sparse_solve`). With CPU async dispatch on, a process that had run
+    two relaxation programs hung once inside that callback (0 % CPU, on ``np.asarray`` of its
+    argument; the known class of jax-ml/jax#25861), and finished with it off. It must be set
+    before the CPU backend starts; later it has no effect. The demo takes the same wall time
+    either way (docs/benchmarks.md, "Host callbacks and CPU async dispatch"). Library users in
+    their own processes decide for themselves (README, "float64 is required").
+    """
+    jax.config.update("jax_enable_x64", True)
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
 
 
 def is_concrete(x) -> bool:

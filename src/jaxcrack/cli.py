@@ -25,6 +25,7 @@ import time
 import warnings
 from pathlib import Path
 
+from ._checks import setup_process
 from .cli_output import Reporter, StopFlag, run_callbacks, warning_printer
 from .cli_parser import PROG, build_parser
 from .config import (
@@ -68,12 +69,6 @@ def _merged(args, keys) -> tuple[dict, set]:
 # --------------------------------------------------------------------------------------------
 # Terminal output
 # --------------------------------------------------------------------------------------------
-
-
-def _setup_jax():
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
 
 
 def _finish(outcome, rep, cmd, sigflag) -> int:
@@ -120,7 +115,7 @@ def cmd_run(args, *, label=None, cmd="jaxcrack run") -> int:
             opts["nx"], opts["stop_depth"], opts["max_events"]
         )
     out = Path(opts["out"] or _default_out(opts["nx"], opts["ny"]))
-    _setup_jax()
+    setup_process()
     from . import analytic
     from .runloop import simulate_to_dir
 
@@ -176,7 +171,7 @@ def cmd_resume(args) -> int:
             v = conf.get(key)
         if v is not None and key not in ("seed", "gamma_file"):
             expect[key] = None if v is NONE else v
-    _setup_jax()
+    setup_process()
     from .rundir import check_expected, read_manifest
     from .runloop import check_cadence, resume_dir
 
@@ -253,7 +248,7 @@ def cmd_plot(args) -> int:
     formats = _formats(args.formats)
     if not (args.scale > 0 and math.isfinite(args.scale)):
         raise UsageError(f"scale must be > 0, got {args.scale}")
-    _setup_jax()
+    setup_process()
     path = Path(args.dir)
     folder = Path(args.out) if args.out else path / "figures"
     rep = Reporter(quiet=args.quiet, progress=False)
@@ -466,7 +461,7 @@ def cmd_sweep(args) -> int:
         return 0
     t0 = time.perf_counter()
     if args.point_index is not None or args.serial:
-        _setup_jax()
+        setup_process()
         sw.write_listing(out, spec)
         idx = [args.point_index] if args.point_index is not None else range(n)
         states = []
@@ -525,7 +520,7 @@ def cmd_summarize(args) -> int:
     formats = _formats(args.formats)
     if args.x0_max is not None and not (args.x0_max > 0 and math.isfinite(args.x0_max)):
         raise UsageError(f"x0-max must be > 0, got {args.x0_max}")
-    _setup_jax()
+    setup_process()
     from .sweep import summarize
 
     csv_path, figs, rows = summarize(args.dir, out=args.out, x0_max=args.x0_max, formats=formats)
@@ -610,7 +605,7 @@ def main(argv=None) -> int:
         "calibrate": cmd_calibrate,
     }
     try:
-        _setup_jax()  # every command works in float64 (the sweep specs compute onset pressures)
+        setup_process()  # every command works in float64 (the sweep specs compute onset pressures)
         return handlers[args.command](args)
     except KeyboardInterrupt:
         print(

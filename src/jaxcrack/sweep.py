@@ -48,6 +48,7 @@ import time
 import uuid
 from pathlib import Path
 
+from ._checks import setup_process
 from .config import model_inputs, sim_options
 from .files import RunDirError
 from .rundir import MANIFEST, read_manifest
@@ -133,12 +134,6 @@ def worker_env() -> dict:
     }
 
 
-def _setup_jax():
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-
-
 def run_seed(
     pdir,
     params: dict,
@@ -158,7 +153,7 @@ def run_seed(
     worker process; it turns on float64 itself. Returns ``{"seed", "status", "n_events",
     "error"}`` with status ``skipped``, ``finished``, ``failed`` or ``interrupted``.
     """
-    _setup_jax()
+    setup_process()
 
     run_dir = Path(pdir) / seed_dir_name(seed)
     deadline = time.monotonic() + LOCK_WAIT_S
