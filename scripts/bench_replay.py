@@ -18,8 +18,11 @@ stage), and per event (event, wall s, iterations, evaluations, factorisations, m
 converged). For every spec after the first, each event also reports how far its relaxed state
 is from the first spec's: the largest difference of the margins of the wet interface cells
 (those decide the next flip; ``u`` itself is not unique where vertices touch only expanded dry
-cells), of ``J~``, and whether the next flip candidate is the same. Each spec runs in this
-process one after another; run it pinned to one core.
+cells), of ``J~``, and whether the next flip candidate is the same. Every event also checks
+the run's own decision in the spec's state: whether the run's flip is the flip candidate of
+the state relaxed before it (and nothing was unstable at the grid pressures the run stepped
+past), with the candidate's and the flip's margins; the events where it is not are listed.
+Each spec runs in this process one after another; run it pinned to one core.
 
 The flips come from the newest checkpoint of ``--flips`` (default: RUN), or with ``--events``
 from a run's ``events.csv`` (it holds every event, also those after the newest checkpoint).
@@ -124,12 +127,19 @@ def replay(run: Path, spec: str, start: dict, flips: dict, stop: int, ref=None) 
     for e in range(int(start["n_events"]), stop):
         _FACTORISATIONS[0] = 0
         t = time.perf_counter()
-        evals, ok = 0, True
-        for kk in range(k + 1, int(flips["event_p_index"][e]) + 1):
+        evals, ok, stable_below = 0, True, True
+        k_event = int(flips["event_p_index"][e])
+        for kk in range(k + 1, k_event + 1):
+            # The run stepped past the grid pressure k: nothing was unstable there.
+            stable_below &= not bool(most_unstable(lat, u, jnp.asarray(phi), k * prm.dp, gamma)[0])
             u = u * (kk / k) ** (1 / prm.nu)
             u, info = jc.relax(lat, u, jnp.asarray(phi), kk * prm.dp, prm, options=ro)
             evals, ok, k = evals + int(info.grad_evals), ok and bool(info.converged), kk
-        phi[int(flips["event_cell"][e])] = float(flips["event_dry"][e])
+        # The run chose this event's flip in the state relaxed here (before the flip).
+        cell = int(flips["event_cell"][e])
+        any_u, cand, cand_margin = most_unstable(lat, u, jnp.asarray(phi), k * prm.dp, gamma)
+        run_flip_margin = float(jc.margins(lat, u, k * prm.dp, gamma)[cell])
+        phi[cell] = float(flips["event_dry"][e])
         u, info = jc.relax(lat, u, jnp.asarray(phi), k * prm.dp, prm, options=ro)
         jax.block_until_ready(u)
         jax.effects_barrier()
@@ -142,11 +152,18 @@ def replay(run: Path, spec: str, start: dict, flips: dict, stop: int, ref=None) 
             factorisations=_FACTORISATIONS[0],
             grad_norm=float(info.grad_norm),
             converged=bool(info.converged) and ok,
+            # The flip relaxed here, judged in the state this spec relaxed before it (the
+            # previous row's): is it this state's flip candidate, and at what margins?
+            run_flip_is_candidate=bool(any_u) and int(cand) == cell and stable_below,
+            candidate_margin=float(cand_margin),
+            run_flip_margin=run_flip_margin,
         )
         if ref is not None:
             row.update(_compare(lat, prm, gamma, phi, k * prm.dp, u, ref[len(rows)]))
         rows.append(row)
         states.append(u)
+        # One line per event on stderr: a long replay stopped early keeps what it measured.
+        print(f"{spec} {json.dumps(row)}", file=sys.stderr, flush=True)
     wall = np.array([r["wall_s"] for r in rows])
     ge = np.array([r["grad_evals"] + r["p_step_grad_evals"] for r in rows])
     return dict(
@@ -157,6 +174,7 @@ def replay(run: Path, spec: str, start: dict, flips: dict, stop: int, ref=None) 
         median_grad_evals=float(np.median(ge)),
         factorisations=int(sum(r["factorisations"] for r in rows[1:])),
         nonconverged=[(r["event"], r["grad_norm"]) for r in rows if not r["converged"]],
+        flips_not_candidate=[r["event"] for r in rows if not r["run_flip_is_candidate"]],
         rows=rows,
     ), states
 

@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import jax
+import numpy as np
 
 import jaxcrack as jc
 
@@ -251,6 +252,16 @@ def test_bench_replay_repeats_the_runs_relaxations(tmp_path):
     assert sum(ck["event_p_steps"][2:6]) > 0  # the window has pressure steps to repeat
     assert out["runs"]["plbfgs"]["nonconverged"] == []
     assert all(r["factorisations"] == 0 for r in rows)  # plbfgs never factors
+    # With the run's own solver every flip of the run is the candidate of the state before it,
+    # at the margin the run recorded (the replayed relaxations are the run's).
+    assert out["runs"]["plbfgs"]["flips_not_candidate"] == []
+    assert all(r["run_flip_is_candidate"] for r in rows)
+    np.testing.assert_allclose(
+        [r["run_flip_margin"] for r in rows], ck["event_margin"][2:6], rtol=0, atol=1e-12
+    )
+    np.testing.assert_array_equal(
+        [r["candidate_margin"] for r in rows], [r["run_flip_margin"] for r in rows]
+    )
     out = mod.main(
         [str(run), "--start", "2", "--stop", "6", "--events", str(run / "events.csv")]
         + ["--solvers", "plbfgs", "auto-current", "--out", str(tmp_path / "replay2.json")]
