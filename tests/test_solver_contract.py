@@ -182,10 +182,10 @@ def test_auto_current_with_lowrank_rebuilds_reaches_the_same_minimum():
 
 def test_auto_current_patience_changes_no_converged_relaxation():
     """crawl_patience acts only where auto-current's last stage would stop unconverged: on
-    the contract's states, which converge, the default (3) gives the result of 1 (the old
+    the contract's states, which converge, the default (10) gives the result of 1 (the old
     rule) to the bit."""
     base = jc.RelaxOptions("auto-current", GTOL, MAXITER)
-    assert base.crawl_patience == 3
+    assert base.crawl_patience == 10
     for u0, phi, p, prm in STATES:
         u_a, i_a = jc.relax(LAT, u0, phi, p, prm, options=base.replace(crawl_patience=1))
         u_b, i_b = jc.relax(LAT, u0, phi, p, prm, options=base)

@@ -113,7 +113,8 @@ class RelaxOptions:
     crawl_patience: ``"auto-current"``'s last stage stops after this many consecutive rounds
     (one L-BFGS run between two rebuilds of the operator) that lower neither max|grad| nor
     J~, going on from where each such round ended, and returns the last state that lowered
-    one (``1``: stop at the first such round, as before session 15). A relaxation that
+    one (``1``: stop at the first such round, as before session 15; 3 left 1 of 3 replayed
+    late 80x80 flips unconverged where 10 converged it). A relaxation that
     converges with ``1`` is unchanged to the bit; one that ended unconverged at such a round
     goes on (docs/benchmarks.md, "Unconverged late relaxations: patience in the last
     stage").
@@ -129,7 +130,7 @@ class RelaxOptions:
     linear_solver: str = "superlu"
     crawl_refresh: int = 10
     crawl_lowrank: int = 0
-    crawl_patience: int = 3
+    crawl_patience: int = 10
 
     def __post_init__(self):
         if self.linear_solver not in LINEAR_SOLVERS:
