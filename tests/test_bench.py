@@ -309,3 +309,28 @@ def test_bench_precond_reports_every_piece_and_the_two_solves_agree(tmp_path):
     assert rec["in_grads"]["grad"] == 1.0
     # The same system (ridge 1e-8 of the largest diagonal entry), two direct solvers.
     assert rec["solve_rel_diff_blockchol_superlu"] < 1e-8
+
+
+def test_bench_factor_reuse_repeats_the_run_and_counts_its_factorisations(tmp_path):
+    """scripts/bench_factor_reuse.py at a tiny size: its teacher-forced replay repeats the
+    run's relaxations iteration for iteration and finds the run's flip as the candidate at
+    every event; every relaxation that iterates builds at least one factorisation, and a
+    fresh first round that converges is the whole relaxation."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "bench_factor_reuse", ROOT / "scripts" / "bench_factor_reuse.py"
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "reuse.json"
+    mod.main(["--n", "6", "--dry", "0.1", "--cases", "ip", "--out", str(out)])
+    res = json.loads(out.read_text())["ip"]
+    s = res["summary"]
+    assert s["events"] >= 3 and s["candidates_ok"] == s["flips_equal_to_run"] == s["events"], s
+    assert s["factorisations"] >= s["relaxations_that_iterate"] > 0, s
+    for r in res["relaxations"]:
+        if r["fresh_converged"]:
+            assert (r["fresh_iterations"], r["converged"]) == (r["iterations"], True), r
+    fr = s["first_round"]
+    assert fr["oracle_cost_grads"] <= min(fr["fresh_cost_grads"], fr["stale_cost_grads"])
