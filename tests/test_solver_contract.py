@@ -160,6 +160,8 @@ def test_tunables_are_fields_of_the_compile_key():
     for bad in (0, -1, 2.5, "3"):
         with pytest.raises(ValueError, match="crawl_patience must be an integer >= 1"):
             jc.RelaxOptions(crawl_patience=bad)
+        with pytest.raises(ValueError, match="current_memory must be an integer >= 1"):
+            jc.RelaxOptions(current_memory=bad)
     with pytest.raises(ValueError, match="solver must be one of"):
         jc.RelaxOptions("bfgs")
 
@@ -172,6 +174,43 @@ def test_auto_current_with_lowrank_rebuilds_reaches_the_same_minimum():
     for u0, phi, p, prm in STATES:
         u_a, i_a = jc.relax(LAT, u0, phi, p, prm, options=base)
         u_b, i_b = jc.relax(LAT, u0, phi, p, prm, options=base.replace(crawl_lowrank=24))
+        _check_info(i_b, u_b, phi, p, prm, u0)
+        assert bool(i_a.converged) and bool(i_b.converged)
+        wet = np.asarray(phi) == 0
+        s_a = np.asarray(jc.margins(LAT, u_a, p, jnp.ones(LAT.num_cells)))[wet]
+        s_b = np.asarray(jc.margins(LAT, u_b, p, jnp.ones(LAT.num_cells)))[wet]
+        np.testing.assert_allclose(s_b, s_a, rtol=0, atol=1e-10)
+
+
+def test_auto_current_memory_reaches_its_stages_and_the_same_minimum(monkeypatch):
+    """current_memory is the L-BFGS memory of auto-current's current-stiffness stages, and
+    only of those (every L-BFGS that auto runs keeps lbfgs.MEMORY); with a larger memory the
+    relaxations end where the default does: the same wet-cell margins."""
+    from jaxcrack import lbfgs, solvers
+    from jaxcrack.relaxation import problem
+
+    seen = []
+
+    def recording(*args, memory=lbfgs.MEMORY, **kw):
+        seen.append(memory)
+        return lbfgs.lbfgs_minimize(*args, memory=memory, **kw)
+
+    monkeypatch.setattr(solvers, "lbfgs_minimize", recording)
+    u0, phi, p, prm = STATES[2]  # shear band: every stage runs
+    pb = problem(LAT, phi, p, prm)
+    x0 = full_to_free(LAT, u0)
+    opts = jc.RelaxOptions("auto-current", GTOL, MAXITER, auto_switch=3, current_memory=23)
+    solvers.solve(pb, x0, opts)
+    assert 23 in seen and set(seen) <= {23, lbfgs.MEMORY}, seen
+    seen.clear()
+    solvers.solve(pb, x0, opts.replace(solver="auto"))
+    assert seen and set(seen) == {lbfgs.MEMORY}, seen
+    monkeypatch.undo()
+
+    base = jc.RelaxOptions("auto-current", GTOL, MAXITER)
+    for u0, phi, p, prm in STATES:
+        u_a, i_a = jc.relax(LAT, u0, phi, p, prm, options=base)
+        u_b, i_b = jc.relax(LAT, u0, phi, p, prm, options=base.replace(current_memory=30))
         _check_info(i_b, u_b, phi, p, prm, u0)
         assert bool(i_a.converged) and bool(i_b.converged)
         wet = np.asarray(phi) == 0
@@ -212,7 +251,7 @@ def test_current_descent_patience_goes_on_from_where_a_failed_round_ended(monkey
     x0 = jnp.zeros(2 * LAT.num_free_vertices)
     starts = []
 
-    def fake_round(pb, x, f, gn, opts, hinv, maxiter, crawl, start=None):
+    def fake_round(pb, x, f, gn, opts, hinv, maxiter, crawl, start=None, memory=None):
         s = x if start is None else start
         jax.debug.callback(lambda v: starts.append(float(v)), s[0])
         end = s + 1.0

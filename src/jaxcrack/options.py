@@ -117,7 +117,9 @@ class RelaxOptions:
     late 80x80 flips unconverged where 10 converged it). A relaxation that
     converges with ``1`` is unchanged to the bit; one that ended unconverged at such a round
     goes on (docs/benchmarks.md, "Unconverged late relaxations: patience in the last
-    stage").
+    stage"). current_memory: the L-BFGS curvature pairs of ``"auto-current"``'s first and
+    last stages (its Newton stage and current-stiffness rescue, shared with ``"auto"``, and
+    every other L-BFGS keep :data:`jaxcrack.lbfgs.MEMORY`, 10).
     """
 
     solver: str = "auto"
@@ -131,6 +133,7 @@ class RelaxOptions:
     crawl_refresh: int = 10
     crawl_lowrank: int = 0
     crawl_patience: int = 10
+    current_memory: int = 10
 
     def __post_init__(self):
         if self.linear_solver not in LINEAR_SOLVERS:
@@ -158,6 +161,9 @@ class RelaxOptions:
         if not _is_int(self.crawl_patience) or self.crawl_patience < 1:
             raise ValueError(f"crawl_patience must be an integer >= 1, got {self.crawl_patience!r}")
         object.__setattr__(self, "crawl_patience", int(self.crawl_patience))
+        if not _is_int(self.current_memory) or self.current_memory < 1:
+            raise ValueError(f"current_memory must be an integer >= 1, got {self.current_memory!r}")
+        object.__setattr__(self, "current_memory", int(self.current_memory))
         if not isinstance(self.descent_line_search, bool):
             raise ValueError(
                 f"descent_line_search must be True or False, got {self.descent_line_search!r}"

@@ -38,7 +38,7 @@ from jax import lax
 from . import blockchol, precond
 from .adapters import jaxopt_minimize, optax_minimize
 from .contract import Problem, combine_info, inf_norm, relax_info
-from .lbfgs import lbfgs_minimize
+from .lbfgs import MEMORY, lbfgs_minimize
 from .mechanics import free_to_full, volumetric_strain
 from .newton import cell_free_dofs, element_hessians, projected_newton, trust_region_newton
 from .options import SOLVERS, RelaxOptions
@@ -139,7 +139,7 @@ def current_preconditioner(pb: Problem, x, opts: RelaxOptions):
     return lambda q: blockchol.apply_inverse(pb.lattice, factor, q)
 
 
-def _descent_round(pb, x, f, gn, opts, hinv, maxiter, crawl, start=None):
+def _descent_round(pb, x, f, gn, opts, hinv, maxiter, crawl, start=None, memory=MEMORY):
     """One round of :func:`_current_descent`: L-BFGS from ``start`` (default ``x``) with the
     operator ``hinv``, judged against the kept state ``x`` (``J~ = f`` where ``crawl``,
     ``max|grad| = gn``); returns the state kept, its ``J~`` and ``max|grad|``, whether the
@@ -153,6 +153,7 @@ def _descent_round(pb, x, f, gn, opts, hinv, maxiter, crawl, start=None):
         value_and_grad_fn=descent_value_and_grad(pb, opts),
         armijo_ftol=opts.armijo_ftol,
         crawl_limit=crawl,
+        memory=memory,
     )
     progress = info.grad_norm < gn
     f2 = f
@@ -166,7 +167,9 @@ def _descent_round(pb, x, f, gn, opts, hinv, maxiter, crawl, start=None):
     return x2, f2, gn2, progress, info, end
 
 
-def _current_descent(pb, x0, opts, previous, maxiter, crawl=0, lowrank=0, patience=1):
+def _current_descent(
+    pb, x0, opts, previous, maxiter, crawl=0, lowrank=0, patience=1, memory=MEMORY
+):
     """L-BFGS whose initial inverse Hessian is the exact inverse of the current stiffness
     (DESIGN.md section 3: the operator that pays is the current one), built at the warm start
     and rebuilt at the state reached whenever the L-BFGS stalls (a failed line search from a
@@ -193,7 +196,9 @@ def _current_descent(pb, x0, opts, previous, maxiter, crawl=0, lowrank=0, patien
     and starts each round where the last one ended; the state returned is the last one that
     made progress. Late in a run J~ changes by less than its rounding over a crawling round
     (80x80, Fig. 2 parameters, flip 3952: the last round moved ``u`` and left J~ equal to 16
-    digits), so one such round is not evidence of a minimum."""
+    digits), so one such round is not evidence of a minimum.
+
+    ``memory`` (static): the L-BFGS curvature pairs kept within a round."""
     lat = pb.lattice
     if lowrank:
         k0 = hess_blocks(lat, pb.params)(x0)
@@ -220,7 +225,7 @@ def _current_descent(pb, x0, opts, previous, maxiter, crawl=0, lowrank=0, patien
         start = cur[0] if patience > 1 else None
         hinv = operator(x if start is None else start, state)
         x2, f2, gn2, progress, info, end = _descent_round(
-            pb, x, f, gn, opts, hinv, maxiter - it, crawl, start
+            pb, x, f, gn, opts, hinv, maxiter - it, crawl, start, memory
         )
         cur = end if patience > 1 else ()
         it2 = it + info.iterations
@@ -433,6 +438,7 @@ def _auto_current_continue(pb, x0, opts, previous):
         opts.crawl_refresh,
         opts.crawl_lowrank,
         opts.crawl_patience,
+        opts.current_memory,
     )
 
 
@@ -450,6 +456,7 @@ def _auto_current_descent(pb, x0, opts, previous):
         min(opts.auto_switch, opts.iteration_cap),
         opts.crawl_refresh,
         opts.crawl_lowrank,
+        memory=opts.current_memory,
     )
 
 
