@@ -119,7 +119,9 @@ class RelaxOptions:
     goes on (docs/benchmarks.md, "Unconverged late relaxations: patience in the last
     stage"). current_memory: the L-BFGS curvature pairs of ``"auto-current"``'s first and
     last stages (its Newton stage and current-stiffness rescue, shared with ``"auto"``, and
-    every other L-BFGS keep :data:`jaxcrack.lbfgs.MEMORY`, 10).
+    every other L-BFGS keep :data:`jaxcrack.lbfgs.MEMORY`, 10). 30 made whole 32x32 runs
+    1.06-1.13x faster; on 11 late 80x80 flips 30 was 0.94x and 50 1.31x (docs/benchmarks.md,
+    "L-BFGS memory of the current-stiffness stages"), so the default stays 10.
     """
 
     solver: str = "auto"
