@@ -166,20 +166,26 @@ def test_tunables_are_fields_of_the_compile_key():
         jc.RelaxOptions("bfgs")
 
 
-def test_auto_current_with_lowrank_rebuilds_reaches_the_same_minimum():
-    """auto-current with crawl_lowrank (its rebuilds may keep the factorisation and add
-    rank-one terms, tests/test_blockchol.py) honours the contract and ends where the default
-    does: the same wet-cell margins, far below the 1e-6 between flips."""
+def _ends_where_auto_current_does(**change):
+    """auto-current with ``change`` honours the contract on every contract state and ends
+    where the default does: the same wet-cell margins, far below the 1e-6 between flips."""
     base = jc.RelaxOptions("auto-current", GTOL, MAXITER)
     for u0, phi, p, prm in STATES:
         u_a, i_a = jc.relax(LAT, u0, phi, p, prm, options=base)
-        u_b, i_b = jc.relax(LAT, u0, phi, p, prm, options=base.replace(crawl_lowrank=24))
+        u_b, i_b = jc.relax(LAT, u0, phi, p, prm, options=base.replace(**change))
         _check_info(i_b, u_b, phi, p, prm, u0)
         assert bool(i_a.converged) and bool(i_b.converged)
         wet = np.asarray(phi) == 0
         s_a = np.asarray(jc.margins(LAT, u_a, p, jnp.ones(LAT.num_cells)))[wet]
         s_b = np.asarray(jc.margins(LAT, u_b, p, jnp.ones(LAT.num_cells)))[wet]
         np.testing.assert_allclose(s_b, s_a, rtol=0, atol=1e-10)
+
+
+def test_auto_current_with_lowrank_rebuilds_reaches_the_same_minimum():
+    """auto-current with crawl_lowrank (its rebuilds may keep the factorisation and add
+    rank-one terms, tests/test_blockchol.py) honours the contract and ends where the default
+    does: the same wet-cell margins, far below the 1e-6 between flips."""
+    _ends_where_auto_current_does(crawl_lowrank=24)
 
 
 def test_auto_current_memory_reaches_its_stages_and_the_same_minimum(monkeypatch):
@@ -207,16 +213,7 @@ def test_auto_current_memory_reaches_its_stages_and_the_same_minimum(monkeypatch
     assert seen and set(seen) == {lbfgs.MEMORY}, seen
     monkeypatch.undo()
 
-    base = jc.RelaxOptions("auto-current", GTOL, MAXITER)
-    for u0, phi, p, prm in STATES:
-        u_a, i_a = jc.relax(LAT, u0, phi, p, prm, options=base)
-        u_b, i_b = jc.relax(LAT, u0, phi, p, prm, options=base.replace(current_memory=30))
-        _check_info(i_b, u_b, phi, p, prm, u0)
-        assert bool(i_a.converged) and bool(i_b.converged)
-        wet = np.asarray(phi) == 0
-        s_a = np.asarray(jc.margins(LAT, u_a, p, jnp.ones(LAT.num_cells)))[wet]
-        s_b = np.asarray(jc.margins(LAT, u_b, p, jnp.ones(LAT.num_cells)))[wet]
-        np.testing.assert_allclose(s_b, s_a, rtol=0, atol=1e-10)
+    _ends_where_auto_current_does(current_memory=30)
 
 
 def test_auto_current_patience_changes_no_converged_relaxation():

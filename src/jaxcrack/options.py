@@ -77,6 +77,15 @@ def _plain(v):
     return v
 
 
+# The integer tunables of RelaxOptions with their least valid value.
+_RELAX_COUNTS = (
+    ("crawl_refresh", 0),
+    ("crawl_lowrank", 0),
+    ("crawl_patience", 1),
+    ("current_memory", 1),
+)
+
+
 @dataclasses.dataclass(frozen=True)
 class RelaxOptions:
     """How one relaxation (procedure P1) is solved.
@@ -154,18 +163,11 @@ class RelaxOptions:
             object.__setattr__(self, "maxiter", int(self.maxiter))
         if not _is_int(self.auto_switch) or self.auto_switch < 1:
             raise ValueError(f"auto_switch must be an integer >= 1, got {self.auto_switch!r}")
-        if not _is_int(self.crawl_refresh) or self.crawl_refresh < 0:
-            raise ValueError(f"crawl_refresh must be an integer >= 0, got {self.crawl_refresh!r}")
-        object.__setattr__(self, "crawl_refresh", int(self.crawl_refresh))
-        if not _is_int(self.crawl_lowrank) or self.crawl_lowrank < 0:
-            raise ValueError(f"crawl_lowrank must be an integer >= 0, got {self.crawl_lowrank!r}")
-        object.__setattr__(self, "crawl_lowrank", int(self.crawl_lowrank))
-        if not _is_int(self.crawl_patience) or self.crawl_patience < 1:
-            raise ValueError(f"crawl_patience must be an integer >= 1, got {self.crawl_patience!r}")
-        object.__setattr__(self, "crawl_patience", int(self.crawl_patience))
-        if not _is_int(self.current_memory) or self.current_memory < 1:
-            raise ValueError(f"current_memory must be an integer >= 1, got {self.current_memory!r}")
-        object.__setattr__(self, "current_memory", int(self.current_memory))
+        for name, least in _RELAX_COUNTS:
+            v = getattr(self, name)
+            if not _is_int(v) or v < least:
+                raise ValueError(f"{name} must be an integer >= {least}, got {v!r}")
+            object.__setattr__(self, name, int(v))
         if not isinstance(self.descent_line_search, bool):
             raise ValueError(
                 f"descent_line_search must be True or False, got {self.descent_line_search!r}"
