@@ -190,8 +190,8 @@ def test_auto_current_with_lowrank_rebuilds_reaches_the_same_minimum():
 
 def test_auto_current_memory_reaches_its_stages_and_the_same_minimum(monkeypatch):
     """current_memory is the L-BFGS memory of auto-current's current-stiffness stages, and
-    only of those (every L-BFGS that auto runs keeps lbfgs.MEMORY); with a larger memory the
-    relaxations end where the default does: the same wet-cell margins."""
+    only of those (every L-BFGS that auto runs keeps lbfgs.MEMORY); with the old memory (10)
+    the relaxations end where the default (50) does: the same wet-cell margins."""
     from jaxcrack import lbfgs, solvers
     from jaxcrack.relaxation import problem
 
@@ -212,8 +212,9 @@ def test_auto_current_memory_reaches_its_stages_and_the_same_minimum(monkeypatch
     solvers.solve(pb, x0, opts.replace(solver="auto"))
     assert seen and set(seen) == {lbfgs.MEMORY}, seen
     monkeypatch.undo()
-
-    _ends_where_auto_current_does(current_memory=30)
+    # The default is 50 (session 16); 10, the memory before, ends at the same minimum.
+    assert jc.RelaxOptions().current_memory == 50
+    _ends_where_auto_current_does(current_memory=10)
 
 
 def test_auto_current_patience_changes_no_converged_relaxation():

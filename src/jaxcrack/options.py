@@ -128,9 +128,9 @@ class RelaxOptions:
     goes on (docs/benchmarks.md, "Unconverged late relaxations: patience in the last
     stage"). current_memory: the L-BFGS curvature pairs of ``"auto-current"``'s first and
     last stages (its Newton stage and current-stiffness rescue, shared with ``"auto"``, and
-    every other L-BFGS keep :data:`jaxcrack.lbfgs.MEMORY`, 10). 30 made whole 32x32 runs
-    1.06-1.13x faster; on 11 late 80x80 flips 30 was 0.94x and 50 1.31x (docs/benchmarks.md,
-    "L-BFGS memory of the current-stiffness stages"), so the default stays 10.
+    every other L-BFGS keep :data:`jaxcrack.lbfgs.MEMORY`, 10). 50 (10 before session 16)
+    made whole 32x32 runs 1.04-1.10x faster and 51 late 80x80 flips 1.22x, with the same
+    flip candidates (docs/benchmarks.md, "L-BFGS memory of the current-stiffness stages").
     """
 
     solver: str = "auto"
@@ -144,7 +144,7 @@ class RelaxOptions:
     crawl_refresh: int = 10
     crawl_lowrank: int = 0
     crawl_patience: int = 10
-    current_memory: int = 10
+    current_memory: int = 50
 
     def __post_init__(self):
         if self.linear_solver not in LINEAR_SOLVERS:
