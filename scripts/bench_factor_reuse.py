@@ -44,55 +44,19 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxcrack as jc  # noqa: E402
-from jaxcrack import blockchol, newton, solvers, step  # noqa: E402
+from jaxcrack import blockchol, solvers  # noqa: E402
 from jaxcrack.contract import inf_norm  # noqa: E402
 from jaxcrack.flip_rule import most_unstable  # noqa: E402
 from jaxcrack.mechanics import free_to_full, full_to_free  # noqa: E402
 from jaxcrack.relaxation import problem  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_late import CASES, factor_cost  # noqa: E402  (the cases and unit costs of the harness)
-
-_COUNT = {"factorisations": 0, "host_solves": 0}
-
-
-def _counting():
-    """Wrap ``blockchol.factorize`` and the SuperLU host solver (module attributes, looked up at
-    trace time) so that every executed one is counted; returns the function that unwraps."""
-    fac, host = blockchol.factorize, newton._host_solver
-
-    def counted_factorize(lattice, k_elem, ridge):
-        f = fac(lattice, k_elem, ridge)
-        jax.debug.callback(
-            lambda _: _COUNT.__setitem__("factorisations", _COUNT["factorisations"] + 1),
-            f.G[0, 0, 0],
-        )
-        return f
-
-    def counted_host(lattice):
-        solve = host(lattice)
-
-        def run(kdata, g, ridge):
-            _COUNT["host_solves"] += 1
-            return solve(kdata, g, ridge)
-
-        return run
-
-    # The compiled steps are cached per lattice and options; a step compiled before the wrap
-    # would count nothing, so the cache is cleared on both sides of the measurement.
-    step._compiled_advance.cache_clear()
-    blockchol.factorize, newton._host_solver = counted_factorize, counted_host
-
-    def undo():
-        blockchol.factorize, newton._host_solver = fac, host
-        step._compiled_advance.cache_clear()
-
-    return undo
+from bench_late import CASES, COUNTS, counting, factor_cost  # noqa: E402  (the harness's)
 
 
 def profile_run(lat, gamma, prm, ro, dry):
     """One ``auto-current`` run step by step: per-step wall, counters and the events."""
-    undo = _counting()
+    undo = counting()
     try:
         opts = jc.RunOptions(stop_dry_fraction=dry, solver=ro.solver, gtol=ro.gtol)
         runner = jc.Runner(lat, gamma, prm, options=opts, relax_options=ro)
@@ -100,12 +64,12 @@ def profile_run(lat, gamma, prm, ro, dry):
         steps = []
         t0 = time.perf_counter()
         while not runner.finished:
-            t, c0 = time.perf_counter(), dict(_COUNT)
+            t, c0 = time.perf_counter(), dict(COUNTS)
             if runner.step():
                 steps.append(
                     dict(
                         wall_s=time.perf_counter() - t,
-                        **{k: _COUNT[k] - c0[k] for k in _COUNT},
+                        **{k: COUNTS[k] - c0[k] for k in COUNTS},
                     )
                 )
         wall = time.perf_counter() - t0
@@ -198,7 +162,7 @@ def summarize(rows, steps, unit, res, ok):
     g = unit["value_and_grad_in_loop_us"] * 1e-6
     replayed = [(r["iterations"], r["evals"]) for r in rows if r["kind"] == "flip"]
     run = list(zip(res.events.iterations.tolist(), res.events.grad_evals.tolist(), strict=True))
-    same = np.array([a == b for a, b in zip(replayed, run, strict=True)])
+    same = np.array([mine == theirs for mine, theirs in zip(replayed, run, strict=True)])
     w = np.array([s["wall_s"] for s in steps[1:]])  # the first step compiles
     return dict(
         relaxations=len(rows),

@@ -40,7 +40,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxcrack as jc  # noqa: E402
-from jaxcrack import blockchol  # noqa: E402
+from jaxcrack import blockchol, newton, step  # noqa: E402
 from jaxcrack.mechanics import free_to_full, full_to_free, mechanical_energy  # noqa: E402
 from jaxcrack.solvers import hess_blocks  # noqa: E402
 
@@ -48,6 +48,45 @@ CASES = {
     "ip": dict(K=1e4, G=1e3, dgamma=1e-2),
     "fig2": dict(K=1e5, G=2e4, dgamma=1e-3),
 }
+
+# Executed block-Cholesky factorisations and SuperLU host solves, while counting() is on.
+COUNTS = {"factorisations": 0, "host_solves": 0}
+
+
+def counting():
+    """Wrap ``blockchol.factorize`` and the SuperLU host solver (module attributes, looked up at
+    trace time) so that every executed one increments :data:`COUNTS`; returns the function
+    that unwraps. The compiled steps are cached per lattice and options, and a step compiled
+    before the wrap would count nothing, so that cache is cleared on both sides."""
+    fac, host = blockchol.factorize, newton._host_solver
+
+    def counted_factorize(lattice, k_elem, ridge):
+        f = fac(lattice, k_elem, ridge)
+        jax.debug.callback(
+            lambda _: COUNTS.__setitem__("factorisations", COUNTS["factorisations"] + 1),
+            f.G[0, 0, 0],
+        )
+        return f
+
+    def counted_host(lattice):
+        solve = host(lattice)
+
+        def run(kdata, g, ridge):
+            COUNTS["host_solves"] += 1
+            return solve(kdata, g, ridge)
+
+        return run
+
+    step._compiled_advance.cache_clear()
+    blockchol.factorize, newton._host_solver = counted_factorize, counted_host
+
+    def undo():
+        blockchol.factorize, newton._host_solver = fac, host
+        step._compiled_advance.cache_clear()
+
+    return undo
+
+
 BANDS = ((0.0, 0.02), (0.02, 0.05), (0.05, 0.1), (0.1, 0.2), (0.2, 0.3), (0.3, 1.0))
 
 

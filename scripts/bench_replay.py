@@ -53,14 +53,13 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxcrack as jc  # noqa: E402
-from jaxcrack import blockchol  # noqa: E402
 from jaxcrack.checkpoints import list_checkpoints, read_checkpoint  # noqa: E402
 from jaxcrack.flip_rule import interface_masks, most_unstable  # noqa: E402
 from jaxcrack.mechanics import mechanical_energy  # noqa: E402
 from jaxcrack.rundir import lattice_from, params_from, read_manifest  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_late import relax_options  # noqa: E402  (the spec parser of the whole-run harness)
+from bench_late import COUNTS, counting, relax_options  # noqa: E402  (the harness's)
 
 
 def checkpoint_at(run: Path, n_events: int | None) -> dict:
@@ -72,26 +71,6 @@ def checkpoint_at(run: Path, n_events: int | None) -> dict:
     if n not in found:
         raise SystemExit(f"{run}: no checkpoint after {n} events (there are {sorted(found)})")
     return read_checkpoint(found[n], read_manifest(run))
-
-
-_FACTORISATIONS = [0]
-
-
-def _tick(_):
-    _FACTORISATIONS[0] += 1
-
-
-def _count_factorisations():
-    """Wrap ``blockchol.factorize`` (module attribute, looked up at trace time by the solvers)
-    so that every executed factorisation increments a host counter."""
-    inner = blockchol.factorize
-
-    def counted(lattice, k_elem, ridge):
-        f = inner(lattice, k_elem, ridge)
-        jax.debug.callback(_tick, f.G[0, 0, 0])
-        return f
-
-    blockchol.factorize = counted
 
 
 def flips_from_events(path: Path) -> dict:
@@ -125,7 +104,7 @@ def replay(run: Path, spec: str, start: dict, flips: dict, stop: int, ref=None) 
     u, phi, k = jnp.asarray(start["u"]), np.array(start["phi"]), int(start["p_index"])
     rows, states = [], []
     for e in range(int(start["n_events"]), stop):
-        _FACTORISATIONS[0] = 0
+        COUNTS["factorisations"] = 0
         t = time.perf_counter()
         evals, ok, stable_below = 0, True, True
         k_event = int(flips["event_p_index"][e])
@@ -149,7 +128,7 @@ def replay(run: Path, spec: str, start: dict, flips: dict, stop: int, ref=None) 
             iterations=int(info.iterations),
             grad_evals=int(info.grad_evals),
             p_step_grad_evals=evals,
-            factorisations=_FACTORISATIONS[0],
+            factorisations=COUNTS["factorisations"],
             grad_norm=float(info.grad_norm),
             converged=bool(info.converged) and ok,
             # The flip relaxed here, judged in the state this spec relaxed before it (the
@@ -207,7 +186,7 @@ def main(argv=None):
     if not int(start["n_events"]) < args.stop <= n_flips:
         raise SystemExit(f"--stop must lie in ({int(start['n_events'])}, {n_flips}]")
     out = dict(run=str(args.run), start=int(start["n_events"]), stop=args.stop, runs={})
-    _count_factorisations()
+    counting()  # on for the whole process
     ref = None
     for s in args.solvers:
         out["runs"][s], states = replay(args.run, s, start, flips, args.stop, ref)
