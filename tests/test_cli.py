@@ -94,6 +94,10 @@ def test_help_of_every_command(capsys, tmp_path_factory):
         (["--K", "1", "--G", "0.5"], "hardness condition"),
         (["--gamma-file", "missing.npy"], "gamma_file"),
         (["--p-max", "0.5"], "p_max"),
+        (["--tunable", "bogus=1"], "crawl_lowrank"),  # names the valid tunables
+        (["--tunable", "crawl_patience"], "NAME=VALUE"),
+        (["--tunable", "crawl_patience=abc"], "tunable crawl_patience needs a value of type int"),
+        (["--tunable", "crawl_patience=0"], "crawl_patience must be an integer >= 1"),
     ],
 )
 def test_invalid_run_options_exit_2_naming_the_parameter(args, name, tmp_path, capsys):
@@ -169,7 +173,14 @@ def test_info(config_run, tmp_path_factory):
     out, _, _ = config_run
     proc = sh(tmp_path_factory, "info", str(out), timeout=120)
     assert proc.returncode == 0, proc.stderr
-    for text in ("status         finished", "K = 10000", "x64 True", "jax 0.", "5 events"):
+    for text in (
+        "status         finished",
+        "K = 10000",
+        "x64 True",
+        "jax 0.",
+        "5 events",
+        "tunables       the package defaults (last session)",
+    ):
         assert text in proc.stdout, proc.stdout
     proc = sh(tmp_path_factory, "info", str(out), "--json", timeout=120)
     s = json.loads(proc.stdout)
@@ -199,6 +210,10 @@ def test_resume_finished_and_with_different_parameters(config_run, tmp_path_fact
     assert "K: 10000.0 in the run directory, 20000.0 given" in capsys.readouterr().err
     assert cli.main(["resume", str(out), "--seed", "5"]) == 2
     assert "seed: 2 in the run directory, 5 given" in capsys.readouterr().err
+    assert cli.main(["resume", str(out), "--tunable", "current_memory=0"]) == 2
+    assert "current_memory must be an integer >= 1" in capsys.readouterr().err
+    assert cli.main(["resume", str(out), "--keep-checkpoints", "1"]) == 2
+    assert "keep_checkpoints must be an integer >= 2" in capsys.readouterr().err
     assert cli.main(["run", "--nx", "6", "--ny", "6", "--G", "0", "--out", str(out), "-q"]) == 2
     err = capsys.readouterr().err
     assert "different parameters" in err and "G: 1000.0 in the run directory, 0.0 given" in err

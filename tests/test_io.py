@@ -266,3 +266,81 @@ def test_gamma_file_formats(tmp_path):
         rundir.load_gamma_file(tmp_path / "short.npy", lat)
     with pytest.raises(ValueError, match="gamma_file .* does not exist"):
         rundir.load_gamma_file(tmp_path / "nope.npy", lat)
+
+
+def test_tunables_are_recorded_per_session_and_carried_on_by_resume(case, finished, tmp_path):
+    """A relaxation tunable set at the start reaches the relaxations (auto_switch=5 hands the
+    6x6 relaxations to Newton after 5 L-BFGS steps, so the iteration counts change while the
+    flips stay those of the default run), is recorded per session but not in the
+    fingerprint, and an interrupted run resumed without tunables carries it on: the result
+    equals the uninterrupted run's to the bit."""
+    ropts = jc.RelaxOptions(auto_switch=5)
+    whole = run_dir(tmp_path / "whole", case, relax_options=ropts).result
+    ref = case[3]
+    assert np.array_equal(whole.events.cell, ref.events.cell)
+    assert not np.array_equal(whole.events.iterations, ref.events.iterations)
+    m0 = json.loads((tmp_path / "whole" / "run.json").read_text())
+    assert m0["sessions"][0]["tunables"] == {"auto_switch": 5}
+    assert m0["sessions"][0]["relax_options"]["current_memory"] == jc.RelaxOptions().current_memory
+
+    path = tmp_path / "run"
+    n = {"k": 0}
+
+    def stop():
+        n["k"] += 1
+        return n["k"] > 5
+
+    run_dir(path, case, relax_options=ropts, checkpoint_every=100, should_stop=stop)
+    res = runloop.resume_dir(path)
+    assert res.status == "finished" and res.resumed_from == 5
+    assert_same_result(res.result, whole)
+    m = json.loads((path / "run.json").read_text())
+    assert [s["tunables"] for s in m["sessions"]] == [{"auto_switch": 5}] * 2
+    # the fingerprint is the default run's: tunables are not part of what defines the run
+    plain = json.loads((finished[0] / "run.json").read_text())
+    assert m["fingerprint"] == m0["fingerprint"] == plain["fingerprint"]
+    assert plain["sessions"][0]["tunables"] == {}
+
+
+def test_resume_changes_tunables_and_keep_and_refuses_bad_ones(case, tmp_path):
+    path = tmp_path / "run"
+    n = {"k": 0}
+
+    def stop():
+        n["k"] += 1
+        return n["k"] > 3
+
+    run_dir(path, case, checkpoint_every=1, should_stop=stop)
+    before = (path / "run.json").read_text()
+    for bad, msg in [
+        ({"nope": 1}, "unknown relaxation tunable.*valid: auto_switch"),
+        ({"solver": "newton"}, "unknown relaxation tunable.*run options"),
+        ({"crawl_patience": 0}, "crawl_patience must be an integer >= 1"),
+    ]:
+        with pytest.raises(ValueError, match=msg):
+            runloop.resume_dir(path, tunables=bad)
+    with pytest.raises(ValueError, match="keep_checkpoints must be an integer >= 2"):
+        runloop.resume_dir(path, keep_checkpoints=1)
+    assert (path / "run.json").read_text() == before  # refused before anything was written
+    res = runloop.resume_dir(path, tunables={"auto_switch": 5}, keep_checkpoints=4)
+    assert res.status == "finished"
+    # the default run's flips; the new tunable is recorded for the new session only
+    assert np.array_equal(res.result.events.cell, case[3].events.cell)
+    m = json.loads((path / "run.json").read_text())
+    assert [s["tunables"] for s in m["sessions"]] == [{}, {"auto_switch": 5}]
+    assert m["checkpointing"]["keep"] == 4
+    assert [k for k, _ in checkpoints.list_checkpoints(path)] == [5, 6, 7, 8]
+    with pytest.raises(ValueError, match="relax_options must have the run's solver"):
+        run_dir(tmp_path / "x", case, relax_options=jc.RelaxOptions(solver="newton"))
+    assert not (tmp_path / "x").exists()
+
+
+def test_parse_tunable():
+    from jaxcrack.options import parse_tunable
+
+    assert parse_tunable("crawl-lowrank=96") == ("crawl_lowrank", 96)
+    assert parse_tunable("stiffness_ridge=1e-7") == ("stiffness_ridge", 1e-7)
+    assert parse_tunable("descent_line_search=False") == ("descent_line_search", False)
+    assert parse_tunable("linear_solver=blockchol") == ("linear_solver", "blockchol")
+    with pytest.raises(ValueError, match="type bool"):
+        parse_tunable("descent_line_search=1")

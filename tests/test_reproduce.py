@@ -237,6 +237,38 @@ def test_rundir_store_continues_an_interrupted_run_from_its_pack(
     assert again["snapshots"] == d["snapshots"]
 
 
+def test_rundir_store_resumes_with_tunables_and_more_checkpoints(
+    rundir_fig2, tmp_path, monkeypatch
+):
+    """A run stopped after 7 events and continued with ``--tunable auto_switch=5
+    --keep-checkpoints 3``: the new session records the tunable (the first none), the run
+    keeps 3 checkpoints, and it makes the uninterrupted run's flips. Bad values stop before
+    anything runs."""
+    common = _mod("common")
+    out, _ = rundir_fig2
+    argv = ["--scale", "smoke", "--store", "rundir", "--out", str(tmp_path), "--no-progress"]
+    for bad, msg in [
+        (["--tunable", "bogus=1"], "--tunable: a tunable is written NAME=VALUE"),
+        (["--keep-checkpoints", "1"], "--keep-checkpoints must be an integer >= 2"),
+    ]:
+        with pytest.raises(SystemExit, match=msg):
+            _mod("fig2_drying").main(argv + bad)
+    with pytest.raises(SystemExit, match="need --store rundir"):
+        _mod("fig2_drying").main(["--scale", "smoke", "--tunable", "auto_switch=5"])
+    monkeypatch.setattr(common, "STOP_AFTER_EVENTS", 7)
+    with pytest.raises(common.Interrupted):
+        _fig2_rundir(tmp_path)
+    monkeypatch.setattr(common, "STOP_AFTER_EVENTS", None)
+    _mod("fig2_drying").main(argv + ["--tunable", "auto_switch=5", "--keep-checkpoints", "3"])
+    (run,) = (tmp_path / ".runs").iterdir()
+    m = json.loads((run / "run.json").read_text())
+    assert [s["tunables"] for s in m["sessions"]] == [{}, {"auto_switch": 5}]
+    assert m["checkpointing"]["keep"] == 3 and len(list((run / "checkpoints").iterdir())) == 3
+    a, b = _events(tmp_path), _events(out)
+    np.testing.assert_array_equal(np.asarray(a.cell), np.asarray(b.cell))
+    assert not np.array_equal(np.asarray(a.iterations), np.asarray(b.iterations))
+
+
 def test_draw_unfinished_draws_a_stopped_run_without_computing(tmp_path, monkeypatch):
     """--draw-unfinished makes the figure from what the store holds: a run stopped after 7
     events is drawn with those 7 events, nothing runs (a Runner would raise), the pack is left

@@ -110,6 +110,23 @@ def parser(description: str) -> argparse.ArgumentParser:
         "it (a provisional figure; its JSON lists the unfinished runs)",
     )
     ap.add_argument(
+        "--tunable",
+        action="append",
+        default=None,
+        metavar="NAME=VALUE",
+        help="with --store rundir, a relaxation tunable (jaxcrack.options.RELAX_TUNABLES) for "
+        "the runs this call computes in its own process; recorded per session in each run's "
+        "run.json, not in its key, and carried on when the run is resumed (repeatable)",
+    )
+    ap.add_argument(
+        "--keep-checkpoints",
+        type=int,
+        default=None,
+        metavar="N",
+        help="with --store rundir, keep the newest N (>= 2) local checkpoints of each run this "
+        "call computes, so that hard relaxations can be replayed (the pack keeps one)",
+    )
+    ap.add_argument(
         "--progress",
         action=argparse.BooleanOptionalAction,
         default=None,
@@ -133,6 +150,21 @@ def resolve(args: argparse.Namespace) -> argparse.Namespace:
         raise SystemExit(
             "--draw-unfinished needs --store rundir (the pickle store keeps only finished runs)"
         )
+    from jaxcrack.options import parse_tunable
+
+    tunables = {}
+    for text in getattr(args, "tunable", None) or []:
+        try:
+            name, value = parse_tunable(text)
+        except ValueError as exc:
+            raise SystemExit(f"--tunable: {exc}") from None
+        tunables[name] = value
+    args.tunables = tunables
+    keep = getattr(args, "keep_checkpoints", None)
+    if (tunables or keep is not None) and args.store != "rundir":
+        raise SystemExit("--tunable and --keep-checkpoints need --store rundir")
+    if keep is not None and keep < 2:
+        raise SystemExit(f"--keep-checkpoints must be an integer >= 2, got {keep}")
     # --draw-unfinished: key -> {"events", "stop_reason"} of each run this call draws before it
     # finished (per call, so that run_all's later figures are not stamped by an earlier one)
     args.unfinished = {}
@@ -558,7 +590,13 @@ def _run_dir(args, spec, keep_snapshots, load=True):
             # Counted in run.json (n_nonconverged), as the pickle store counts the warnings.
             warnings.filterwarnings("ignore", message=".*converge.*")
             if m is not None:
-                outcome = resume_dir(local, should_stop=should_stop, callbacks=cb)
+                outcome = resume_dir(
+                    local,
+                    tunables=getattr(args, "tunables", None) or None,
+                    keep_checkpoints=getattr(args, "keep_checkpoints", None),
+                    should_stop=should_stop,
+                    callbacks=cb,
+                )
                 if counted["snapshots_left_out"]:
                     on_message(
                         f"resumed without {counted['snapshots_left_out']} snapshot(s) that "
@@ -567,17 +605,21 @@ def _run_dir(args, spec, keep_snapshots, load=True):
             else:
                 lat = jc.TriangularLattice(spec["n"], spec["n"])
                 stops = _stops(spec)
+                solver = spec.get("solver", "auto")
+                relax = jc.RelaxOptions(solver).replace(**(getattr(args, "tunables", None) or {}))
                 outcome = simulate_to_dir(
                     local,
                     lat,
                     jc.random_gamma(spec["seed"], lat, spec["dgamma"]),
                     jc.Params(spec["K"], spec["G"], spec["dgamma"]),
                     gamma_source={"seed": spec["seed"]},
-                    solver=spec.get("solver", "auto"),
+                    solver=solver,
+                    relax_options=relax,
                     snapshot_every=spec["snapshot_every"],
                     on_nonconvergence="warn",
                     checkpoint_every=CHECKPOINT_EVERY,
                     checkpoint_seconds=CHECKPOINT_SECONDS,
+                    keep_checkpoints=getattr(args, "keep_checkpoints", None) or 2,
                     should_stop=should_stop,
                     callbacks=cb,
                     **stops,

@@ -26,7 +26,7 @@ import warnings
 from pathlib import Path
 
 from ._checks import setup_process
-from .cli_output import Reporter, StopFlag, run_callbacks, warning_printer
+from .cli_output import Reporter, StopFlag, info_lines, run_callbacks, warning_printer
 from .cli_parser import PROG, build_parser
 from .config import (
     CADENCE_KEYS,
@@ -39,6 +39,7 @@ from .config import (
     model_inputs,
     sim_options,
 )
+from .options import RunOptions, parse_tunable, with_tunables
 
 __all__ = ["main", "build_parser"]
 
@@ -115,6 +116,7 @@ def cmd_run(args, *, label=None, cmd="jaxcrack run") -> int:
             opts["nx"], opts["stop_depth"], opts["max_events"]
         )
     out = Path(opts["out"] or _default_out(opts["nx"], opts["ny"]))
+    relax = with_tunables(RunOptions(**sim_options(opts)), _tunables(args))
     setup_process()
     from . import analytic
     from .runloop import simulate_to_dir
@@ -150,6 +152,7 @@ def cmd_run(args, *, label=None, cmd="jaxcrack run") -> int:
                 checkpoint_every=opts["checkpoint_every"],
                 checkpoint_seconds=opts["checkpoint_seconds"],
                 keep_checkpoints=opts["keep_checkpoints"],
+                relax_options=relax,
                 overwrite=getattr(args, "overwrite", False),
                 label=label,
                 should_stop=flag,
@@ -159,6 +162,18 @@ def cmd_run(args, *, label=None, cmd="jaxcrack run") -> int:
         rep.close()
     args._outcome = outcome
     return _finish(outcome, rep, cmd, flag)
+
+
+def _tunables(args) -> dict:
+    """``--tunable NAME=VALUE`` options as ``{name: value}`` (``UsageError`` on a bad one)."""
+    out = {}
+    for text in getattr(args, "tunable", None) or []:
+        try:
+            name, value = parse_tunable(text)
+        except ValueError as exc:
+            raise UsageError(f"--tunable: {exc}") from None
+        out[name] = value
+    return out
 
 
 def cmd_resume(args) -> int:
@@ -176,7 +191,9 @@ def cmd_resume(args) -> int:
     from .runloop import check_cadence, resume_dir
 
     # The cadence is validated as `run` validates it, before anything else (0 is refused).
-    check_cadence(args.checkpoint_every, args.checkpoint_seconds, 2)
+    keep = getattr(args, "keep_checkpoints", None)
+    check_cadence(args.checkpoint_every, args.checkpoint_seconds, 2 if keep is None else keep)
+    tunables = _tunables(args)
 
     path = Path(args.dir)
     m = read_manifest(path)
@@ -194,6 +211,7 @@ def cmd_resume(args) -> int:
                     f"run directory, {v!r} given)"
                 )
     check_expected(path, m, expect)
+    with_tunables(RunOptions.from_dict(m["options"]), tunables)  # a bad value: exit 2 now
     if m.get("status") == "finished":
         print(f"jaxcrack resume: {path} is already finished ({m.get('n_events')} events)")
         return 0
@@ -214,6 +232,8 @@ def cmd_resume(args) -> int:
                 expect=expect,
                 checkpoint_every=args.checkpoint_every,
                 checkpoint_seconds=args.checkpoint_seconds,
+                keep_checkpoints=keep,
+                tunables=tunables,
                 should_stop=flag,
                 callbacks=run_callbacks(rep),
             )
@@ -261,53 +281,13 @@ def cmd_plot(args) -> int:
 
 def cmd_info(args) -> int:
     from .rundir import run_summary
+    from .runloop import recorded_tunables
 
     s = run_summary(args.dir)
     if args.json:
         print(json.dumps(s, indent=2))
         return 2 if s["problems"] else 0
-    m = s["manifest"]
-    p = m["params"]
-    o = m["options"]
-    v = m["versions"]
-    lat = m["lattice"]
-    lines = [
-        f"run directory  {s['path']}" + (f"  (label: {m['label']})" if m.get("label") else ""),
-        f"status         {m['status']}"
-        + (f", stop reason {m['stop_reason']}" if m["status"] != "running" else "")
-        + (f"; error: {m['error']}" if m.get("error") else ""),
-        f"lattice        {lat['nx']} x {lat['ny']} vertices ({2 * lat['ny'] * (lat['nx'] - 1)} "
-        "cells)",
-        "parameters     "
-        + ", ".join(f"{k} = {p[k]:g}" for k in ("K", "G", "dgamma", "nu", "b"))
-        + f", dp = {p['dp']:.6g}",
-        f"gamma          {json.dumps(m['gamma'].get('source'))}, sha256 "
-        f"{m['gamma']['sha256'][:16]}...",
-        "options        " + ", ".join(f"{k} = {o[k]}" for k in o if o[k] is not None),
-        f"versions       jaxcrack {v.get('jaxcrack')}, jax {v.get('jax')}, jaxlib "
-        f"{v.get('jaxlib')}, numpy {v.get('numpy')}, x64 {v.get('x64')}, backend "
-        f"{v.get('backend')}",
-        f"created        {m.get('created')}, updated {m.get('updated')}, "
-        f"{len(m.get('sessions', []))} session(s), compute {m.get('wall_time_s', 0):.1f} s",
-    ]
-    ck = ", ".join(
-        f"{c['n_events']} ({'ok' if c['valid'] else 'CORRUPT'})" for c in s["checkpoints"]
-    )
-    lines.append(f"checkpoints    after events: {ck or 'none'}")
-    lines.append(
-        f"snapshots      {len(s['snapshots'])} (after events {s['snapshots'][:8]}"
-        + (" ...)" if len(s["snapshots"]) > 8 else ")")
-    )
-    st = s["state"]
-    if st is not None:
-        lines.append(
-            f"last state     {st['n_events']} events, p = {st['p']:.9g}, (p-1)/dgamma = "
-            f"{st['(p-1)/dgamma']:.4f}, dry fraction {st['dry_fraction']:.4f}, X_max "
-            f"{st['X_max']:.3f}, X_0 {st['X_0']:.4f}, all converged {st['all_converged']}"
-        )
-    else:
-        lines.append("last state     no valid checkpoint")
-    lines += [f"WARNING        {p}" for p in s["problems"]]
+    lines = info_lines(s, recorded_tunables(s["manifest"]))
     print("\n".join(lines))
     for p in s["problems"]:
         print(f"jaxcrack info: warning: {p}", file=sys.stderr)
@@ -405,6 +385,8 @@ def cmd_run_seeds(args) -> int:
                 progress=args.progress,
                 checkpoint_every=None,
                 checkpoint_seconds=None,
+                keep_checkpoints=None,
+                tunable=args.tunable,
                 gamma_file=None,
                 **{k: opts[k] for k in keys if k != "seed"},
                 seed=s,

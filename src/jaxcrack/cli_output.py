@@ -5,12 +5,13 @@ callbacks and warning printer that report through them.
 
 from __future__ import annotations
 
+import json
 import signal
 import sys
 
 from .cli_parser import PROG
 
-__all__ = ["Reporter", "StopFlag", "run_callbacks", "warning_printer"]
+__all__ = ["Reporter", "StopFlag", "run_callbacks", "warning_printer", "info_lines"]
 
 
 class Reporter:
@@ -140,3 +141,57 @@ def warning_printer(rep):
         rep.warn(str(message))
 
     return show
+
+
+def info_lines(s: dict, tunables: dict) -> list[str]:
+    """The lines that ``jaxcrack info DIR`` prints for the summary ``s`` of
+    :func:`jaxcrack.rundir.run_summary` and the last session's ``tunables``."""
+    m = s["manifest"]
+    p = m["params"]
+    o = m["options"]
+    v = m["versions"]
+    lat = m["lattice"]
+    lines = [
+        f"run directory  {s['path']}" + (f"  (label: {m['label']})" if m.get("label") else ""),
+        f"status         {m['status']}"
+        + (f", stop reason {m['stop_reason']}" if m["status"] != "running" else "")
+        + (f"; error: {m['error']}" if m.get("error") else ""),
+        f"lattice        {lat['nx']} x {lat['ny']} vertices ({2 * lat['ny'] * (lat['nx'] - 1)} "
+        "cells)",
+        "parameters     "
+        + ", ".join(f"{k} = {p[k]:g}" for k in ("K", "G", "dgamma", "nu", "b"))
+        + f", dp = {p['dp']:.6g}",
+        f"gamma          {json.dumps(m['gamma'].get('source'))}, sha256 "
+        f"{m['gamma']['sha256'][:16]}...",
+        "options        " + ", ".join(f"{k} = {o[k]}" for k in o if o[k] is not None),
+        f"versions       jaxcrack {v.get('jaxcrack')}, jax {v.get('jax')}, jaxlib "
+        f"{v.get('jaxlib')}, numpy {v.get('numpy')}, x64 {v.get('x64')}, backend "
+        f"{v.get('backend')}",
+        f"created        {m.get('created')}, updated {m.get('updated')}, "
+        f"{len(m.get('sessions', []))} session(s), compute {m.get('wall_time_s', 0):.1f} s",
+    ]
+    tun = tunables
+    lines.append(
+        "tunables       "
+        + (", ".join(f"{k} = {v}" for k, v in tun.items()) if tun else "the package defaults")
+        + " (last session)"
+    )
+    ck = ", ".join(
+        f"{c['n_events']} ({'ok' if c['valid'] else 'CORRUPT'})" for c in s["checkpoints"]
+    )
+    lines.append(f"checkpoints    after events: {ck or 'none'}")
+    lines.append(
+        f"snapshots      {len(s['snapshots'])} (after events {s['snapshots'][:8]}"
+        + (" ...)" if len(s["snapshots"]) > 8 else ")")
+    )
+    st = s["state"]
+    if st is not None:
+        lines.append(
+            f"last state     {st['n_events']} events, p = {st['p']:.9g}, (p-1)/dgamma = "
+            f"{st['(p-1)/dgamma']:.4f}, dry fraction {st['dry_fraction']:.4f}, X_max "
+            f"{st['X_max']:.3f}, X_0 {st['X_0']:.4f}, all converged {st['all_converged']}"
+        )
+    else:
+        lines.append("last state     no valid checkpoint")
+    lines += [f"WARNING        {p}" for p in s["problems"]]
+    return lines

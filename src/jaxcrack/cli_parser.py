@@ -11,7 +11,14 @@ import argparse
 
 from .config import CADENCE_KEYS, CHOICES, NONE, OPTIONAL, RUN_KEYS
 
-__all__ = ["PROG", "typed_option", "add_run_options", "add_output_options", "build_parser"]
+__all__ = [
+    "PROG",
+    "typed_option",
+    "add_run_options",
+    "add_tunable_option",
+    "add_output_options",
+    "build_parser",
+]
 
 PROG = "jaxcrack"
 
@@ -73,6 +80,23 @@ def add_run_options(ap, *, keys=None, for_resume=False):
         grp.add_argument(flag, **kw)
 
 
+def add_tunable_option(ap, help_tail: str):
+    """``--tunable NAME=VALUE`` (repeatable): a relaxation tunable of
+    :data:`~jaxcrack.options.RELAX_TUNABLES`, parsed by the command."""
+    from .options import RELAX_TUNABLES
+
+    ap.add_argument(
+        "--tunable",
+        action="append",
+        default=None,
+        metavar="NAME=VALUE",
+        help=(
+            "set a relaxation tunable (repeatable; recorded per session in run.json, not in "
+            f"the fingerprint); NAME one of {', '.join(RELAX_TUNABLES)}. {help_tail}"
+        ),
+    )
+
+
 def add_output_options(ap):
     """``--quiet`` and ``--progress``."""
     ap.add_argument("--quiet", "-q", action="store_true", help="print errors only")
@@ -128,6 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     add_run_options(r)
+    add_tunable_option(r, "Default: the package's defaults (README, 'Choosing a solver').")
     add_output_options(r)
 
     s = sub.add_parser(
@@ -145,6 +170,14 @@ def build_parser() -> argparse.ArgumentParser:
     add_run_options(s, keys=[k for k in RUN_KEYS if k not in CADENCE_KEYS], for_resume=True)
     s.add_argument("--checkpoint-every", type=typed_option(int, "x"), metavar="N", default=None)
     s.add_argument("--checkpoint-seconds", type=typed_option(float, "x"), metavar="T", default=None)
+    s.add_argument(
+        "--keep-checkpoints",
+        type=typed_option(int, "x"),
+        metavar="N",
+        default=None,
+        help="keep the newest N (>= 2) checkpoints from now on",
+    )
+    add_tunable_option(s, "Default: those of the run's last session; given ones change them.")
     add_output_options(s)
 
     p = sub.add_parser(

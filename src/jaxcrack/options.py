@@ -34,6 +34,10 @@ __all__ = [
     "run_options_of",
     "RUN_ARGS_DOC",
     "relax_options_of",
+    "RELAX_TUNABLES",
+    "tunables_of",
+    "with_tunables",
+    "parse_tunable",
     "RUN_OPTION_NAMES",
     "ON_NONCONVERGENCE",
     "STARTS",
@@ -308,6 +312,63 @@ def relax_options_of(opts: RunOptions, given) -> RelaxOptions:
             f"({given.solver!r}, {given.gtol!r}, {given.maxiter!r})"
         )
     return given
+
+
+# The fields of RelaxOptions that a run does not fix: they change how fast a relaxation gets
+# to its minimum, not what is asked of it (solver, gtol and maxiter are run options, in the
+# fingerprint). A run directory records them per session, and a resumed run may change them.
+RELAX_TUNABLES = tuple(
+    f.name for f in dataclasses.fields(RelaxOptions) if f.name not in ("solver", "gtol", "maxiter")
+)
+
+
+def tunables_of(options: RelaxOptions) -> dict:
+    """``{name: value}`` of the :data:`RELAX_TUNABLES` of ``options`` that differ from their
+    defaults (JSON scalars; ``{}`` at the defaults)."""
+    base = RelaxOptions()
+    return {
+        n: getattr(options, n) for n in RELAX_TUNABLES if getattr(options, n) != getattr(base, n)
+    }
+
+
+def with_tunables(opts: RunOptions, tunables: dict | None) -> RelaxOptions:
+    """The :class:`RelaxOptions` of the run ``opts`` with ``tunables`` (``{name: value}``,
+    names from :data:`RELAX_TUNABLES`) set; ``ValueError`` names an unknown or invalid one."""
+    tunables = dict(tunables or {})
+    bad = sorted(set(tunables) - set(RELAX_TUNABLES))
+    if bad:
+        raise ValueError(
+            f"unknown relaxation tunable(s) {bad}; valid: {', '.join(RELAX_TUNABLES)} "
+            "(solver, gtol and maxiter are run options)"
+        )
+    return opts.relax.replace(**{k: _plain(v) for k, v in tunables.items()})
+
+
+def parse_tunable(text: str) -> tuple[str, object]:
+    """``"name=value"`` (command line) as ``(name, value)``: an integer, a float, or
+    ``true`` / ``false``, by the type of the field's default. ``ValueError`` names the problem."""
+    name, eq, raw = text.partition("=")
+    name = name.strip().replace("-", "_")
+    if not eq or name not in RELAX_TUNABLES:
+        raise ValueError(
+            f"a tunable is written NAME=VALUE with NAME one of {', '.join(RELAX_TUNABLES)}; "
+            f"got {text!r}"
+        )
+    default = getattr(RelaxOptions(), name)
+    raw = raw.strip()
+    try:
+        if isinstance(default, bool):
+            if raw.lower() not in ("true", "false"):
+                raise ValueError
+            return name, raw.lower() == "true"
+        if isinstance(default, int):
+            return name, int(raw)
+        if isinstance(default, float):
+            return name, float(raw)
+        return name, raw
+    except ValueError:
+        kind = type(default).__name__
+        raise ValueError(f"tunable {name} needs a value of type {kind}, got {raw!r}") from None
 
 
 # The Args section of the docstrings of simulate and simulate_batch (jaxcrack.invasion).

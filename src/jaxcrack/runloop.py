@@ -50,7 +50,14 @@ from .files import (
     slow_start_test,
     utc_now,
 )
-from .options import DEFAULT_GTOL, RunOptions
+from .options import (
+    DEFAULT_GTOL,
+    RelaxOptions,
+    RunOptions,
+    relax_options_of,
+    tunables_of,
+    with_tunables,
+)
 from .rundir import (
     EVENTS_CSV,
     GAMMA_FILE,
@@ -75,6 +82,8 @@ __all__ = [
     "check_cadence",
     "simulate_to_dir",
     "resume_dir",
+    "session_entry",
+    "recorded_tunables",
 ]
 
 
@@ -174,6 +183,7 @@ def simulate_to_dir(
     checkpoint_every=50,
     checkpoint_seconds=60.0,
     keep_checkpoints=2,
+    relax_options: RelaxOptions | None = None,
     overwrite=False,
     label: str | None = None,
     should_stop: Callable[[], bool] | None = None,
@@ -187,7 +197,10 @@ def simulate_to_dir(
     every ``checkpoint_every`` events or ``checkpoint_seconds`` seconds (whichever comes first),
     when ``should_stop()`` turns true (checked at every event boundary; the run then ends as
     ``"interrupted"``), on a failure (the last good state) and at the end. The newest
-    ``keep_checkpoints`` (>= 2) checkpoints are kept. ``label`` is stored in the manifest
+    ``keep_checkpoints`` (>= 2) checkpoints are kept. ``relax_options`` sets the relaxation's
+    tunables (:class:`~jaxcrack.options.RelaxOptions` with the run's solver, gtol and maxiter;
+    default: the run's own); they are recorded per session in the manifest, not in the
+    fingerprint, and :func:`resume_dir` carries them on. ``label`` is stored in the manifest
     (``jaxcrack demo`` marks its own directories with it). ``gamma_source`` (JSON) records where
     gamma came from, e.g. ``{"seed": 0}``.
 
@@ -223,6 +236,7 @@ def simulate_to_dir(
         raise ValueError(f"options must be a RunOptions, got {type(options).__name__}")
     elif RunOptions(**kw) != RunOptions():
         raise ValueError("pass either options or the run keywords, not both")
+    ropts = relax_options_of(options, relax_options)
     opts_d = options.to_dict()
     versions = run_versions()
     cadence = {
@@ -261,7 +275,7 @@ def simulate_to_dir(
                 )
             slow_start_test()
             # Validates every input (ValueError) and relaxes the start state.
-            runner = Runner(lattice, gamma, params, options=options)
+            runner = Runner(lattice, gamma, params, options=options, relax_options=ropts)
         except BaseException:
             if created:
                 _remove_empty_dir(path)
@@ -278,11 +292,34 @@ def simulate_to_dir(
         atomic_write(path / GAMMA_FILE, gamma_bytes)
         empty = runner.resume_point().columns
         atomic_write(path / EVENTS_CSV, events_csv_bytes(empty, runner.dp, float(params.dgamma)))
-        manifest["sessions"].append({"started": utc_now(), "from_event": 0, "versions": versions})
+        manifest["sessions"].append(session_entry(0, versions, ropts))
         write_manifest(path, manifest)
         return _drive(
             path, manifest, runner, should_stop, callbacks or Callbacks(), resumed_from=None
         )
+
+
+def session_entry(from_event: int, versions: dict, ropts: RelaxOptions) -> dict:
+    """The manifest's record of one session of a run: when it started, from which event, the
+    versions, every field of its :class:`~jaxcrack.options.RelaxOptions` (``relax_options``,
+    so a later change of a package default stays visible) and those of its tunables that
+    differ from the defaults (``tunables``, which :func:`resume_dir` carries on)."""
+    return {
+        "started": utc_now(),
+        "from_event": from_event,
+        "versions": versions,
+        "relax_options": dataclasses.asdict(ropts),
+        "tunables": tunables_of(ropts),
+    }
+
+
+def recorded_tunables(manifest: dict) -> dict:
+    """The ``tunables`` of the newest session that recorded them (``{}`` for runs made before
+    sessions recorded them: those ran at the package defaults of their day)."""
+    for sess in reversed(manifest.get("sessions") or []):
+        if isinstance(sess, dict) and isinstance(sess.get("tunables"), dict):
+            return dict(sess["tunables"])
+    return {}
 
 
 def _remove_empty_dir(path: Path) -> None:
@@ -301,6 +338,8 @@ def resume_dir(
     expect: dict | None = None,
     checkpoint_every=None,
     checkpoint_seconds=None,
+    keep_checkpoints=None,
+    tunables: dict | None = None,
     should_stop: Callable[[], bool] | None = None,
     callbacks: Callbacks | None = None,
 ) -> RunOutcome:
@@ -311,8 +350,13 @@ def resume_dir(
     with; any that differ from the run directory's make this raise
     :class:`~jaxcrack.rundir.RunDirError`, as do a different major version of jaxcrack, a
     manifest or gamma file that does not match its checksums, and checkpoints written with other
-    parameters. ``checkpoint_every`` / ``checkpoint_seconds`` change the cadence from now on.
-    Returns a :class:`RunOutcome`.
+    parameters. ``checkpoint_every`` / ``checkpoint_seconds`` / ``keep_checkpoints`` change the
+    cadence from now on. The relaxation keeps the tunables of the run's last session
+    (:func:`recorded_tunables`); ``tunables`` (``{name: value}``, names from
+    :data:`~jaxcrack.options.RELAX_TUNABLES`) changes some of them from now on, and the new
+    session records them. They change how fast each relaxation converges, not gtol, so a run
+    continued with other tunables is the same run to within the margin analysis of
+    docs/convergence.md (a near-tie may still part). Returns a :class:`RunOutcome`.
     """
 
     path = Path(path)
@@ -339,27 +383,31 @@ def resume_dir(
             f"{lattice.nx}x{lattice.ny} needs ({lattice.num_cells},)"
         )
     cad = dict(manifest.get("checkpointing", {}))
-    if checkpoint_every is not None or checkpoint_seconds is not None:
+    changes = {
+        "every_events": checkpoint_every,
+        "every_seconds": checkpoint_seconds,
+        "keep": keep_checkpoints,
+    }
+    changes = {k: v for k, v in changes.items() if v is not None}
+    if changes:
         # The same validation as a new run's (0 is refused, not taken as "unchanged").
-        check_cadence(
-            cad.get("every_events") if checkpoint_every is None else checkpoint_every,
-            cad.get("every_seconds") if checkpoint_seconds is None else checkpoint_seconds,
-            cad.get("keep", 2),
-        )
-        if checkpoint_every is not None:
-            cad["every_events"] = checkpoint_every
-        if checkpoint_seconds is not None:
-            cad["every_seconds"] = checkpoint_seconds
+        new = {"every_events": None, "every_seconds": None, "keep": 2, **cad, **changes}
+        check_cadence(new["every_events"], new["every_seconds"], new["keep"])
+        cad.update(changes)
         manifest["checkpointing"] = cad
+    run_opts = RunOptions.from_dict(options)
+    if tunables is not None and not isinstance(tunables, dict):
+        raise ValueError(f"tunables must be a dict {{name: value}}, got {type(tunables).__name__}")
+    ropts = with_tunables(run_opts, {**recorded_tunables(manifest), **(tunables or {})})
 
     lock = DirLock(path)
     with lock:
         return _resume_locked(
-            path, manifest, lattice, params, gamma, RunOptions.from_dict(options), should_stop, cb
+            path, manifest, lattice, params, gamma, run_opts, ropts, should_stop, cb
         )
 
 
-def _resume_locked(path, manifest, lattice, params, gamma, options, should_stop, cb):
+def _resume_locked(path, manifest, lattice, params, gamma, options, ropts, should_stop, cb):
     from .invasion import Runner
     from .results import versions as run_versions
 
@@ -379,14 +427,14 @@ def _resume_locked(path, manifest, lattice, params, gamma, options, should_stop,
     if found is None:
         cb.call("on_message", "no valid checkpoint: starting the run again from the beginning")
         n0 = 0
-        runner = Runner(lattice, gamma, params, options=options)
+        runner = Runner(lattice, gamma, params, options=options, relax_options=ropts)
         snaps_keep = []
     else:
         n0, f, arrays = found
         snaps_keep = [int(k) for k in arrays["snapshot_events"]]
         snapshots = load_snapshots(path, manifest, snaps_keep, cb.on_message)
         point = resume_point_from(arrays, snapshots)
-        runner = Runner(lattice, gamma, params, options=options, resume=point)
+        runner = Runner(lattice, gamma, params, options=options, relax_options=ropts, resume=point)
         cb.call("on_message", f"resuming from {CKPT_DIR}/{f.name} (after event {n0})")
         if runner.onset_index != manifest.get("onset_index", runner.onset_index):
             raise RunDirError(f"refusing to resume {path}: onset index differs from the manifest")
@@ -410,7 +458,7 @@ def _resume_locked(path, manifest, lattice, params, gamma, options, should_stop,
         manifest["wall_time_s"] = 0.0
         manifest["latest_checkpoint"] = None
     versions = run_versions()
-    manifest["sessions"].append({"started": utc_now(), "from_event": n0, "versions": versions})
+    manifest["sessions"].append(session_entry(n0, versions, ropts))
     if versions.get("jax") != manifest["versions"].get("jax") or versions.get(
         "backend"
     ) != manifest["versions"].get("backend"):
