@@ -336,7 +336,7 @@ def test_resume_changes_tunables_and_keep_and_refuses_bad_ones(case, tmp_path):
 
 
 def test_parse_tunable():
-    from jaxcrack.options import parse_tunable
+    from jaxcrack.options import parse_tunable, parse_tunables
 
     assert parse_tunable("crawl-lowrank=96") == ("crawl_lowrank", 96)
     assert parse_tunable("stiffness_ridge=1e-7") == ("stiffness_ridge", 1e-7)
@@ -344,3 +344,8 @@ def test_parse_tunable():
     assert parse_tunable("linear_solver=blockchol") == ("linear_solver", "blockchol")
     with pytest.raises(ValueError, match="type bool"):
         parse_tunable("descent_line_search=1")
+    assert parse_tunables(["current_memory=20", "crawl_patience=3", "current_memory=30"]) == {
+        "current_memory": 30,
+        "crawl_patience": 3,
+    }
+    assert parse_tunables(None) == {}

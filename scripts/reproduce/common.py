@@ -150,16 +150,12 @@ def resolve(args: argparse.Namespace) -> argparse.Namespace:
         raise SystemExit(
             "--draw-unfinished needs --store rundir (the pickle store keeps only finished runs)"
         )
-    from jaxcrack.options import parse_tunable
+    from jaxcrack.options import parse_tunables
 
-    tunables = {}
-    for text in getattr(args, "tunable", None) or []:
-        try:
-            name, value = parse_tunable(text)
-        except ValueError as exc:
-            raise SystemExit(f"--tunable: {exc}") from None
-        tunables[name] = value
-    args.tunables = tunables
+    try:
+        args.tunables = tunables = parse_tunables(getattr(args, "tunable", None))
+    except ValueError as exc:
+        raise SystemExit(f"--tunable: {exc}") from None
     keep = getattr(args, "keep_checkpoints", None)
     if (tunables or keep is not None) and args.store != "rundir":
         raise SystemExit("--tunable and --keep-checkpoints need --store rundir")

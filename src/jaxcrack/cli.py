@@ -39,7 +39,7 @@ from .config import (
     model_inputs,
     sim_options,
 )
-from .options import RunOptions, parse_tunable, with_tunables
+from .options import RunOptions, parse_tunables, with_tunables
 
 __all__ = ["main", "build_parser"]
 
@@ -166,14 +166,10 @@ def cmd_run(args, *, label=None, cmd="jaxcrack run") -> int:
 
 def _tunables(args) -> dict:
     """``--tunable NAME=VALUE`` options as ``{name: value}`` (``UsageError`` on a bad one)."""
-    out = {}
-    for text in getattr(args, "tunable", None) or []:
-        try:
-            name, value = parse_tunable(text)
-        except ValueError as exc:
-            raise UsageError(f"--tunable: {exc}") from None
-        out[name] = value
-    return out
+    try:
+        return parse_tunables(getattr(args, "tunable", None))
+    except ValueError as exc:
+        raise UsageError(f"--tunable: {exc}") from None
 
 
 def cmd_resume(args) -> int:

@@ -38,6 +38,7 @@ __all__ = [
     "tunables_of",
     "with_tunables",
     "parse_tunable",
+    "parse_tunables",
     "RUN_OPTION_NAMES",
     "ON_NONCONVERGENCE",
     "STARTS",
@@ -369,6 +370,12 @@ def parse_tunable(text: str) -> tuple[str, object]:
     except ValueError:
         kind = type(default).__name__
         raise ValueError(f"tunable {name} needs a value of type {kind}, got {raw!r}") from None
+
+
+def parse_tunables(texts) -> dict:
+    """``["name=value", ...]`` (a repeated command-line option; ``None`` for none) as
+    ``{name: value}`` by :func:`parse_tunable`, the last of a repeated name winning."""
+    return dict(parse_tunable(t) for t in texts or [])
 
 
 # The Args section of the docstrings of simulate and simulate_batch (jaxcrack.invasion).
