@@ -96,12 +96,29 @@ def _compare(lat, prm, gamma, phi, p, u, u_ref) -> dict:
     )
 
 
-def replay(run: Path, spec: str, start: dict, flips: dict, stop: int, ref=None) -> dict:
+def replay(
+    run: Path, spec: str, start: dict, flips: dict, stop: int, ref=None, settle=False
+) -> dict:
     m = read_manifest(run)
     lat, prm = lattice_from(m), params_from(m)
     gamma = jnp.asarray(np.load(run / "gamma.npy"))
     ro = relax_options(spec)
     u, phi, k = jnp.asarray(start["u"]), np.array(start["phi"]), int(start["p_index"])
+    settled = None
+    if settle:
+        # The checkpoint's state relaxed once more with this spec, at its own phi and p: where
+        # the run's last relaxation ended unconverged, the next flips are then judged in the
+        # state it was heading for.
+        t = time.perf_counter()
+        u, info = jc.relax(lat, u, jnp.asarray(phi), k * prm.dp, prm, options=ro)
+        settled = dict(
+            wall_s=time.perf_counter() - t,
+            iterations=int(info.iterations),
+            grad_evals=int(info.grad_evals),
+            grad_norm=float(info.grad_norm),
+            converged=bool(info.converged),
+        )
+        print(f"{spec} settle {json.dumps(settled)}", file=sys.stderr, flush=True)
     rows, states = [], []
     for e in range(int(start["n_events"]), stop):
         COUNTS["factorisations"] = 0
@@ -154,6 +171,7 @@ def replay(run: Path, spec: str, start: dict, flips: dict, stop: int, ref=None) 
         factorisations=int(sum(r["factorisations"] for r in rows[1:])),
         nonconverged=[(r["event"], r["grad_norm"]) for r in rows if not r["converged"]],
         flips_not_candidate=[r["event"] for r in rows if not r["run_flip_is_candidate"]],
+        settled_start=settled,
         rows=rows,
     ), states
 
@@ -173,6 +191,13 @@ def main(argv=None):
         "--events", type=Path, default=None, help="take the flips from this events.csv instead"
     )
     ap.add_argument("--solvers", nargs="+", default=["auto-current"])
+    ap.add_argument(
+        "--settle-start",
+        action="store_true",
+        help="relax the start checkpoint's state once more with each spec before the replay "
+        "(a checkpoint after an unconverged relaxation: judge the next flips in the state it "
+        "was heading for; use a spec with a larger maxiter)",
+    )
     ap.add_argument("--out", type=Path, default=Path("replay.json"))
     args = ap.parse_args(argv)
     for s in args.solvers:
@@ -189,7 +214,9 @@ def main(argv=None):
     counting()  # on for the whole process
     ref = None
     for s in args.solvers:
-        out["runs"][s], states = replay(args.run, s, start, flips, args.stop, ref)
+        out["runs"][s], states = replay(
+            args.run, s, start, flips, args.stop, ref, settle=args.settle_start
+        )
         ref = states if ref is None else ref
         short = {k: v for k, v in out["runs"][s].items() if k != "rows"}
         print(f"{s}: {json.dumps(short)}", flush=True)

@@ -275,6 +275,18 @@ def test_bench_replay_repeats_the_runs_relaxations(tmp_path):
     for r in other:
         assert r["converged"] and r["same_next_candidate"], r
         assert r["wet_margin_diff"] <= 1e-10 and abs(r["energy_diff"]) <= 1e-12, r
+    # --settle-start relaxes the checkpoint's state once more first; the run's state is
+    # converged, so that relaxation stops at once and the replay is the one above.
+    out = mod.main(
+        [str(run), "--start", "2", "--stop", "6", "--settle-start", "--solvers", "plbfgs"]
+        + ["--out", str(tmp_path / "replay3.json")]
+    )
+    settled = out["runs"]["plbfgs"]["settled_start"]
+    assert settled["converged"] and settled["iterations"] == 0, settled
+    assert out["runs"]["plbfgs"]["rows"][0]["grad_evals"] == rows[0]["grad_evals"]
+    assert [r["run_flip_margin"] for r in out["runs"]["plbfgs"]["rows"]] == [
+        r["run_flip_margin"] for r in rows
+    ]
 
 
 def test_bench_precond_reports_every_piece_and_the_two_solves_agree(tmp_path):
