@@ -19,6 +19,7 @@ Reported: events/s of each, their ratios to serial, the bound, for each p_search
     python scripts/bench_lanes.py                    # 24x24, 8 seeds, 40 events, IP-like
     python scripts/bench_lanes.py --n 40 --events 50 --case s1
     python scripts/bench_lanes.py --modes serial,threads --events 300 --solver auto-current
+    python scripts/bench_lanes.py --modes serial,machine --transitions lanes loop --events 150
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxcrack as jc  # noqa: E402
+from jaxcrack.machine import TRANSITIONS, default_transitions  # noqa: E402
 
 CASES = {"ip": (1e4, 1e3, 1e-2), "fig2": (1e5, 2e4, 1e-3), "s1": (1e4, 1e3, 1e-3)}
 
@@ -63,13 +65,14 @@ def serial(lat, gammas, prm, opts):
     return out, time.perf_counter() - t
 
 
-def machine(lat, gammas, prm, opts, slots=None):
+def machine(lat, gammas, prm, opts, slots=None, transitions=True):
     """``simulate_batch(..., lanes="machine")`` stepped call by call (:mod:`jaxcrack.machine`):
     one compiled program, each lane in its own phase. Its utilisation is measured, not bounded:
     the lane-evaluations of the solvers' first stages (one per lane and trip at most) over
     ``B`` times the trips of the loop, also counted over the live lanes only (without the
-    batch's tail), and over the trips that evaluated."""
-    r = jc.Runner(lat, gammas, prm, options=opts, batched=True, machine=True, slots=slots)
+    batch's tail), and over the trips that evaluated. ``transitions``: how the lanes' work
+    runs (:data:`jaxcrack.machine.TRANSITIONS`; ``True``: the backend's default)."""
+    r = jc.Runner(lat, gammas, prm, options=opts, batched=True, machine=transitions, slots=slots)
     t = time.perf_counter()
     while not r.finished:
         r.step()
@@ -150,8 +153,17 @@ def main(argv=None):
         "--slots", type=int, default=None, help="machine lanes at once (default: one per seed)"
     )
     ap.add_argument("--p-search", nargs="+", default=list(jc.P_SEARCHES), choices=jc.P_SEARCHES)
+    ap.add_argument(
+        "--transitions",
+        nargs="+",
+        default=None,
+        choices=TRANSITIONS,
+        help="machine modes to time, each beside the serial runs (default: the backend's); "
+        "the first fills the machine_* keys, all go into machine_by_transitions",
+    )
     a = ap.parse_args(argv)
     modes = a.modes.split(",")
+    kinds = a.transitions or [default_transitions()]
     workers = a.workers or os.cpu_count() or 1
     K, G, dg = CASES[a.case]
     lat = jc.TriangularLattice(a.n, a.n)
@@ -165,17 +177,20 @@ def main(argv=None):
         row = dict(p_search=ps)
         if "machine" in modes:
             # with slots, one run more than slots, so that the refill compiles here too
-            machine(lat, gammas[: a.slots + 1] if a.slots else gammas, prm, warm, a.slots)
+            for t in kinds:
+                machine(lat, gammas[: a.slots + 1] if a.slots else gammas, prm, warm, a.slots, t)
         # serial first: it is the reference of the others. With --repeat, serial runs and the
         # machine alternate, and the medians (and the median of the pairwise ratios) are
         # reported, so that a slow spell of a shared machine does not fall on one side only.
-        walls_s, walls_m = [], []
+        walls_s, walls_m = [], {t: [] for t in kinds}
+        out_m = {}
         for _ in range(a.repeat):
             ref, ws = serial(lat, gammas, prm, opts)
             walls_s.append(ws)
             if "machine" in modes:
-                res, wm, mstats = machine(lat, gammas, prm, opts, a.slots)
-                walls_m.append(wm)
+                for t in kinds:
+                    out_m[t] = machine(lat, gammas, prm, opts, a.slots, t)
+                    walls_m[t].append(out_m[t][1])
         ws = float(np.median(walls_s))
         ns = sum(x.n_events for x in ref)
         row.update(serial_events=ns, serial_wall_s=round(ws, 2),
@@ -194,19 +209,24 @@ def main(argv=None):
                        threads_events_per_s=round(nt / wt, 2),
                        threads_over_serial=round((nt / wt) / (ns / ws), 3))  # fmt: skip
         if "machine" in modes:
-            wm = float(np.median(walls_m))
-            ratio = float(np.median(np.asarray(walls_s) / np.asarray(walls_m)))
-            nm = sum(x.n_events for x in res)
-            cmp = [same_flips(x, y) for x, y in zip(res, ref, strict=True)]
-            dms = [d for _, d in cmp if d is not None]
-            row.update(machine_events=nm, machine_wall_s=round(wm, 2),
-                       machine_events_per_s=round(nm / wm, 2),
-                       machine_walls_s=[round(w, 2) for w in walls_m],
-                       machine_over_serial=round(ratio, 3), **mstats,
-                       machine_same_flips=sum(s for s, _ in cmp),
-                       machine_partings={b: parting(x, y) for b, (x, y) in
-                                         enumerate(zip(res, ref, strict=True)) if not cmp[b][0]},
-                       machine_max_margin_diff=max(dms) if dms else None)  # fmt: skip
+            by = {}
+            for t in kinds:
+                res, _, mstats = out_m[t]
+                wm = float(np.median(walls_m[t]))
+                ratio = float(np.median(np.asarray(walls_s) / np.asarray(walls_m[t])))
+                nm = sum(x.n_events for x in res)
+                cmp = [same_flips(x, y) for x, y in zip(res, ref, strict=True)]
+                dms = [d for _, d in cmp if d is not None]
+                by[t] = dict(machine_events=nm, machine_wall_s=round(wm, 2),
+                             machine_events_per_s=round(nm / wm, 2),
+                             machine_walls_s=[round(w, 2) for w in walls_m[t]],
+                             machine_over_serial=round(ratio, 3), **mstats,
+                             machine_same_flips=sum(s for s, _ in cmp),
+                             machine_partings={b: parting(x, y) for b, (x, y) in
+                                               enumerate(zip(res, ref, strict=True))
+                                               if not cmp[b][0]},
+                             machine_max_margin_diff=max(dms) if dms else None)  # fmt: skip
+            row.update(by[kinds[0]], machine_transitions=kinds[0], machine_by_transitions=by)
         rows.append(row)
         print(json.dumps(row), flush=True)
     meta = dict(case=a.case, solver=a.solver, n=a.n, seeds=a.seeds, events=a.events,

@@ -172,12 +172,14 @@ def test_bench_lanes_and_p_search_scripts(tmp_path):
 
     out = tmp_path / "lanes.json"
     argv = ["--n", "6", "--seeds", "2", "--events", "3", "--solver", "plbfgs", "--out", str(out)]
-    load("bench_lanes").main(argv)
+    load("bench_lanes").main(argv + ["--transitions", "lanes", "loop"])
     for row in json.loads(out.read_text())["runs"]:
         assert row["batch_events"] == row["serial_events"] == row["machine_events"] == 6
         assert 0 < row["utilisation_upper_bound"] <= 1
-        assert 0 < row["lane_utilisation"] <= row["live_lane_utilisation"] <= 1
-        assert row["machine_same_flips"] == 2
+        assert row["machine_transitions"] == "lanes"
+        for by in row["machine_by_transitions"].values():
+            assert 0 < by["lane_utilisation"] <= by["live_lane_utilisation"] <= 1
+            assert by["machine_same_flips"] == 2 and by["machine_events"] == 6
     row = load("bench_p_search").compare("fig2", 6, 4, 10, solver="plbfgs")
     assert row["same_flips"] and row["bisect"]["p_step_relaxations"] > 0
     assert row["bisect"]["p_step_relaxations"] < row["step"]["p_step_relaxations"]

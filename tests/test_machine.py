@@ -35,6 +35,8 @@ def _same_run(m, s, lat):
         (1e4, 1e3, 1e-2, "step", "loop", 6),
         # crack-like (the Fig. 2 parameters), with the transitions of an accelerator
         (1e5, 2e4, 1e-3, "bisect", "vmap", 4),
+        # the first stages' trips lane by lane, over the evaluating lanes only, with refill
+        (1e5, 2e4, 1e-3, "bisect", "lanes", 6),
     ],
 )
 def test_machine_lanes_make_the_flips_of_single_runs(K, G, dgamma, p_search, transitions, runs):

@@ -113,8 +113,9 @@ class Runner:
     relaxation (:class:`~jaxcrack.options.RelaxOptions`; its solver, gtol and maxiter must be the
     run's). ``machine=True`` (with ``batched=True``) steps the lanes with the per-lane state
     machine of :mod:`jaxcrack.machine` instead of vmapped :func:`~jaxcrack.step.advance`; a
-    call still gives each lane at most one flip (``"loop"`` or ``"vmap"`` name how its
-    transitions run; ``True`` takes :func:`~jaxcrack.machine.default_transitions`).
+    call still gives each lane at most one flip (``"loop"``, ``"vmap"`` or ``"lanes"`` name how
+    its transitions run, :func:`~jaxcrack.machine.machine_step`; ``True`` takes
+    :func:`~jaxcrack.machine.default_transitions`).
     :meth:`results` gives the :class:`~jaxcrack.results.SimulationResult` list at any boundary.
 
     Resuming is bitwise exact on one machine: the continued run executes the same compiled step

@@ -23,6 +23,8 @@ relaxation, pressure search or line search; the lanes that are done (a batch's t
 take their share of every vmapped evaluation. Measured in docs/benchmarks.md ("Lanes as a
 per-lane state machine"): on a CPU a trip of ``B`` lanes costs as much as ``B`` single-lane
 evaluations, so the machine pays where the lanes of a trip run in parallel (a GPU).
+``transitions="lanes"`` evaluates only the lanes that need it, one after another (the
+CPU's way; measured there too, and still below serial runs on one core).
 
 The passes are those of :func:`~jaxcrack.step.advance`, built from the same functions, and the
 first stage is :func:`~jaxcrack.lbfgs.lbfgs_minimize`'s own iteration, so each lane makes the
@@ -93,8 +95,9 @@ __all__ = [
 ]
 
 
-# How a trip makes the transitions of the lanes that need one (see machine_step).
-TRANSITIONS = ("loop", "vmap")
+# How a trip makes the transitions of the lanes that need one, and (``"lanes"``) its
+# first-stage evaluations (see machine_step).
+TRANSITIONS = ("loop", "vmap", "lanes")
 
 
 class Relaxation(NamedTuple):
@@ -251,7 +254,53 @@ def _machine_fns(lattice, options: RelaxOptions, p_search: str):
         pb = problem(lattice, r.phi, r.p, params)
         return fallback(lambda pb, x, opts, previous: (x, info), stage.rest)(pb, x, options)
 
-    return stage, growth, init_relax, running, (start_iterations, evaluate, accept), rest
+    def lane_trip(relax: Relaxation, go, params):
+        """The same trip work as ``start_iterations``, ``evaluate`` and ``accept``, one lane
+        after another and only in the lanes ``go`` (the lanes in a relaxation that evaluate
+        in this trip): returns ``(relax, ended)``. Each lane runs the single-lane arithmetic
+        (its steepest-descent fall-back a ``lax.cond`` of its own), so a trip costs what its
+        evaluating lanes cost: the choice on a CPU, where a vmapped evaluation of ``B`` lanes
+        costs as much as ``B`` single ones whether or not a lane evaluates."""
+
+        def start_one(r):
+            d, fresh = lbfgs_direction(r.it, hinv=hinv_of(r.factor))
+            dphi0 = jnp.vdot(r.it.g, d)
+            ls = wolfe_init(r.it.x, dphi0, jnp.ones((), d.dtype), r.it.f)
+            return r._replace(d=d, dphi0=dphi0, fresh=fresh, ls=ls, searching=jnp.array(True))
+
+        def work(r):
+            r = lax.cond(r.searching, lambda r: r, start_one, r)
+            pb = problem(lattice, r.phi, r.p, params)
+            vg = descent_value_and_grad(pb, options)
+            ls = wolfe_evaluate(
+                r.ls, vg, pb.grad_fn, r.it.x, r.d, r.dphi0, r.it.f, ftol=options.armijo_ftol
+            )
+            r = r._replace(ls=ls)
+            ended = ~wolfe_running(ls)
+
+            def take(r):
+                it = lbfgs_accept(r.it, r.d, r.fresh, wolfe_result(r.ls))
+                return r._replace(it=it, searching=jnp.array(False))
+
+            return lax.cond(ended, take, lambda r: r, r), ended
+
+        # Only the fields a trip changes go back (the factor, phi, p and j stay).
+        fields = ("it", "d", "dphi0", "fresh", "ls", "searching")
+
+        # Unrolled over the lanes (static indices): a loop over lanes would carry the whole
+        # batch, and XLA copies that carry in and out of every trip's inner loop; each cond
+        # takes one lane's fields only.
+        ended = []
+        for b in range(go.shape[0]):
+            r, e = lax.cond(go[b], work, lambda r: (r, jnp.array(False)), _lane(relax, b))
+            relax = relax._replace(
+                **{f: _set_lane(getattr(relax, f), b, getattr(r, f)) for f in fields}
+            )
+            ended.append(e)
+        return relax, jnp.stack(ended)
+
+    steps = (start_iterations, evaluate, accept, lane_trip)
+    return stage, growth, init_relax, running, steps, rest
 
 
 def _idle_record(event: InvasionState, last: StepRecord) -> StepRecord:
@@ -311,11 +360,17 @@ def machine_step(
     where it is needed (its cost follows the lanes that need one: the choice on a CPU, where a
     vmapped transition costs as much as ``B`` single ones); ``"vmap"`` makes them for all lanes
     at once and keeps the lanes that needed one (one transition's time where the lanes run in
-    parallel: a GPU). The later stages of ``auto`` (rare) always run lane by lane."""
+    parallel: a GPU). ``"lanes"`` makes the transitions as ``"loop"`` and also the first
+    stage's part of a trip lane by lane: the program is unrolled over the ``B`` lanes, and
+    each lane's evaluation is a ``lax.cond`` of its own, so a trip costs what its evaluating
+    lanes cost and a lane that is done costs nothing (for small ``B`` on a CPU: the program,
+    and its compile time, grow with ``B``). The later stages of ``auto`` (rare) always run
+    lane by lane."""
     if transitions not in TRANSITIONS:
         raise ValueError(f"transitions must be one of {TRANSITIONS}, got {transitions!r}")
     stage, growth, init_relax, running, steps, rest = _machine_fns(lattice, options, p_search)
-    start_iterations, evaluate, accept = steps
+    start_iterations, evaluate, accept, lane_trip = steps
+    trip_loop = transitions == "lanes"
     B = m.relaxing.shape[0]
 
     def transition(lane, g, x, info):
@@ -350,7 +405,17 @@ def machine_step(
         # 1. one gradient evaluation of every lane in a relaxation: a lane whose last
         # iteration ended starts the next one (its direction), evaluates its line search once,
         # and takes the step where the search has ended.
-        if stage is not None:
+        if stage is not None and trip_loop:
+            go = m.relaxing & (relax.searching | jax.vmap(running)(relax))
+            relax, ended = lane_trip(relax, go, params)
+            stats = stats._replace(
+                iterating=stats.iterating + jnp.sum(ended),
+                evals=stats.evals + jnp.sum(go),
+                lockstep_evals=stats.lockstep_evals + jnp.sum(go),
+            )
+            need = ~m.event.done & m.relaxing & ~relax.searching & ~jax.vmap(running)(relax)
+            need = need | (~m.event.done & ~m.relaxing)
+        elif stage is not None:
             skip = lambda r: r  # noqa: E731
             begin = m.relaxing & ~relax.searching & jax.vmap(running)(relax)
             relax = lax.cond(jnp.any(begin), lambda r: start_iterations(r, begin), skip, relax)
