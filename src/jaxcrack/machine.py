@@ -226,18 +226,19 @@ def _machine_fns(lattice, options: RelaxOptions, p_search: str):
         d, dphi0, fresh, ls, searching = _select(go, (d, dphi0, fresh, ls, go), old)
         return relax._replace(d=d, dphi0=dphi0, fresh=fresh, ls=ls, searching=searching)
 
+    def line_search_eval(r: Relaxation, params) -> LineSearchState:
+        """One lane's line search after one more evaluation."""
+        pb = problem(lattice, r.phi, r.p, params)
+        vg = descent_value_and_grad(pb, options)
+        return wolfe_evaluate(
+            r.ls, vg, pb.grad_fn, r.it.x, r.d, r.dphi0, r.it.f, ftol=options.armijo_ftol
+        )
+
     def evaluate(relax: Relaxation, go, params):
         """One line-search evaluation of each lane ``go`` (the only gradient evaluation a lane
         makes in a trip, so that no lane waits for another's longer search)."""
-
-        def one(r):
-            pb = problem(lattice, r.phi, r.p, params)
-            vg = descent_value_and_grad(pb, options)
-            return wolfe_evaluate(
-                r.ls, vg, pb.grad_fn, r.it.x, r.d, r.dphi0, r.it.f, ftol=options.armijo_ftol
-            )
-
-        return relax._replace(ls=_select(go, jax.vmap(one)(relax), relax.ls))
+        ls = jax.vmap(line_search_eval, in_axes=(0, None))(relax, params)
+        return relax._replace(ls=_select(go, ls, relax.ls))
 
     def accept(relax: Relaxation, go):
         """The lanes ``go``, whose line search has ended, take its step and store the pair."""
@@ -270,13 +271,8 @@ def _machine_fns(lattice, options: RelaxOptions, p_search: str):
 
         def work(r):
             r = lax.cond(r.searching, lambda r: r, start_one, r)
-            pb = problem(lattice, r.phi, r.p, params)
-            vg = descent_value_and_grad(pb, options)
-            ls = wolfe_evaluate(
-                r.ls, vg, pb.grad_fn, r.it.x, r.d, r.dphi0, r.it.f, ftol=options.armijo_ftol
-            )
-            r = r._replace(ls=ls)
-            ended = ~wolfe_running(ls)
+            r = r._replace(ls=line_search_eval(r, params))
+            ended = ~wolfe_running(r.ls)
 
             def take(r):
                 it = lbfgs_accept(r.it, r.d, r.fresh, wolfe_result(r.ls))
@@ -413,8 +409,6 @@ def machine_step(
                 evals=stats.evals + jnp.sum(go),
                 lockstep_evals=stats.lockstep_evals + jnp.sum(go),
             )
-            need = ~m.event.done & m.relaxing & ~relax.searching & ~jax.vmap(running)(relax)
-            need = need | (~m.event.done & ~m.relaxing)
         elif stage is not None:
             skip = lambda r: r  # noqa: E731
             begin = m.relaxing & ~relax.searching & jax.vmap(running)(relax)
@@ -428,6 +422,7 @@ def machine_step(
                 evals=stats.evals + jnp.sum(go),
                 lockstep_evals=stats.lockstep_evals + B * jnp.any(go),
             )
+        if stage is not None:
             need = ~m.event.done & m.relaxing & ~relax.searching & ~jax.vmap(running)(relax)
             need = need | (~m.event.done & ~m.relaxing)
         else:
