@@ -26,6 +26,8 @@ Each spec runs in this process one after another; run it pinned to one core.
 
 The flips come from the newest checkpoint of ``--flips`` (default: RUN), or with ``--events``
 from a run's ``events.csv`` (it holds every event, also those after the newest checkpoint).
+A long replay is resumable: ``--save-state FILE`` writes the replayed state after every
+event, and ``--resume-state FILE`` (same spec) goes on from it where a checkpoint is far back.
 
     python scripts/bench_replay.py RUNDIR --start 2281 --stop 2341 \\
         --solvers auto-current:crawl_refresh=0 auto-current --out replay.json
@@ -96,8 +98,31 @@ def _compare(lat, prm, gamma, phi, p, u, u_ref) -> dict:
     )
 
 
+def save_state(path: Path, spec: str, u, phi, p_index: int, n_events: int) -> None:
+    """The replayed state after ``n_events`` flips, for ``--resume-state`` (atomic: a replay
+    stopped while writing keeps the previous one)."""
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(
+        tmp,
+        u=np.asarray(u),
+        phi=np.asarray(phi),
+        p_index=np.asarray(p_index, dtype=np.int64),
+        n_events=np.asarray(n_events, dtype=np.int64),
+        spec=np.asarray(spec),
+    )
+    tmp.replace(path)
+
+
+def load_state(path: Path, spec: str) -> dict:
+    """A state written by :func:`save_state`, as the start of a replay with the same spec."""
+    z = dict(np.load(path))
+    if str(z["spec"]) != spec:
+        raise SystemExit(f"{path}: written by spec {str(z['spec'])!r}, not {spec!r}")
+    return z
+
+
 def replay(
-    run: Path, spec: str, start: dict, flips: dict, stop: int, ref=None, settle=False
+    run: Path, spec: str, start: dict, flips: dict, stop: int, ref=None, settle=False, save=None
 ) -> dict:
     m = read_manifest(run)
     lat, prm = lattice_from(m), params_from(m)
@@ -158,6 +183,8 @@ def replay(
             row.update(_compare(lat, prm, gamma, phi, k * prm.dp, u, ref[len(rows)]))
         rows.append(row)
         states.append(u)
+        if save is not None:
+            save_state(save, spec, u, phi, k, e + 1)
         # One line per event on stderr: a long replay stopped early keeps what it measured.
         print(f"{spec} {json.dumps(row)}", file=sys.stderr, flush=True)
     wall = np.array([r["wall_s"] for r in rows])
@@ -198,11 +225,32 @@ def main(argv=None):
         "(a checkpoint after an unconverged relaxation: judge the next flips in the state it "
         "was heading for; use a spec with a larger maxiter)",
     )
+    ap.add_argument(
+        "--save-state",
+        type=Path,
+        default=None,
+        help="after every event, write the replayed state here (one spec only), so that a "
+        "long replay stopped early goes on with --resume-state",
+    )
+    ap.add_argument(
+        "--resume-state",
+        type=Path,
+        default=None,
+        help="start from a state written by --save-state (with the same spec) instead of a "
+        "checkpoint",
+    )
     ap.add_argument("--out", type=Path, default=Path("replay.json"))
     args = ap.parse_args(argv)
     for s in args.solvers:
         relax_options(s)  # a bad spec fails before any run
-    start = checkpoint_at(args.run, args.start)
+    if (args.save_state or args.resume_state) and len(args.solvers) != 1:
+        raise SystemExit("--save-state / --resume-state: give one spec in --solvers")
+    if args.resume_state and (args.start is not None or args.settle_start):
+        raise SystemExit("--resume-state starts from its own state: no --start, --settle-start")
+    if args.resume_state:
+        start = load_state(args.resume_state, args.solvers[0])
+    else:
+        start = checkpoint_at(args.run, args.start)
     if args.events is not None:
         flips = flips_from_events(args.events)
     else:
@@ -215,7 +263,14 @@ def main(argv=None):
     ref = None
     for s in args.solvers:
         out["runs"][s], states = replay(
-            args.run, s, start, flips, args.stop, ref, settle=args.settle_start
+            args.run,
+            s,
+            start,
+            flips,
+            args.stop,
+            ref,
+            settle=args.settle_start,
+            save=args.save_state,
         )
         ref = states if ref is None else ref
         short = {k: v for k, v in out["runs"][s].items() if k != "rows"}

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+import pytest
 
 import jaxcrack as jc
 
@@ -289,6 +290,30 @@ def test_bench_replay_repeats_the_runs_relaxations(tmp_path):
     assert [r["run_flip_margin"] for r in out["runs"]["plbfgs"]["rows"]] == [
         r["run_flip_margin"] for r in rows
     ]
+    # A replay stopped after event 3 and resumed from its saved state repeats the rest of
+    # the replay above, relaxation for relaxation.
+    state = tmp_path / "state.npz"
+    common = ["--events", str(run / "events.csv"), "--solvers", "plbfgs"]
+    mod.main(
+        [str(run), "--start", "2", "--stop", "4", "--save-state", str(state)]
+        + common
+        + ["--out", str(tmp_path / "replay_part.json")]
+    )
+    assert int(np.load(state)["n_events"]) == 4
+    out = mod.main(
+        [str(run), "--stop", "6", "--resume-state", str(state), "--save-state", str(state)]
+        + common
+        + ["--out", str(tmp_path / "replay4.json")]
+    )
+    assert out["start"] == 4 and int(np.load(state)["n_events"]) == 6
+    resumed = out["runs"]["plbfgs"]["rows"]
+    for key in ("grad_evals", "p_step_grad_evals", "run_flip_margin", "candidate_margin"):
+        assert [r[key] for r in resumed] == [r[key] for r in rows[2:]], key
+    with pytest.raises(SystemExit, match="spec"):
+        mod.main(
+            [str(run), "--stop", "6", "--resume-state", str(state), "--solvers", "lbfgs"]
+            + ["--out", str(tmp_path / "replay5.json")]
+        )
 
 
 def test_bench_precond_reports_every_piece_and_the_two_solves_agree(tmp_path):
