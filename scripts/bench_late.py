@@ -40,7 +40,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxcrack as jc  # noqa: E402
-from jaxcrack import blockchol, newton, step  # noqa: E402
+from jaxcrack import blockchol, lbfgs, newton, step  # noqa: E402
 from jaxcrack.mechanics import free_to_full, full_to_free, mechanical_energy  # noqa: E402
 from jaxcrack.solvers import hess_blocks  # noqa: E402
 
@@ -222,19 +222,46 @@ def factor_cost(n, case, rounds=20):
     def chain(x):
         return jax.lax.fori_loop(0, 100, lambda i, x: x - 1e-12 * vg(x)[1], x)
 
-    jax.block_until_ready(chain(x))
-    tl = []
-    for _ in range(5):
-        t = time.perf_counter()
-        jax.block_until_ready(chain(x))
-        tl.append((time.perf_counter() - t) / 100)
+    # The other two pieces of an iteration of auto-current's current-stiffness stages, inside
+    # compiled code too: the L-BFGS two-loop recursion over a full history of
+    # RelaxOptions().current_memory pairs, and one block solve.
+    m = jc.RelaxOptions().current_memory
+    rng = np.random.default_rng(0)
+    S = jnp.asarray(rng.standard_normal((m, x.size)))
+    Y = S + 0.3 * jnp.asarray(rng.standard_normal((m, x.size)))
+    rho = 1.0 / jnp.sum(S * Y, axis=1)
+    count = jnp.asarray(m + 1)
+
+    @jax.jit
+    def chain_two_loop(x):
+        step = lambda i, x: x + 1e-12 * lbfgs.two_loop(x, S, Y, rho, count, m)  # noqa: E731
+        return jax.lax.fori_loop(0, 100, step, x)
+
+    @jax.jit
+    def chain_solve(f, x):
+        step = lambda i, x: x + 1e-12 * blockchol.apply_inverse(lat, f, x)  # noqa: E731
+        return jax.lax.fori_loop(0, 100, step, x)
+
+    def in_loop(f, *a):
+        jax.block_until_ready(f(*a))
+        times = []
+        for _ in range(5):
+            t = time.perf_counter()
+            jax.block_until_ready(f(*a))
+            times.append((time.perf_counter() - t) / 100)
+        return float(np.median(times))
+
+    tl = in_loop(chain, x)
     return dict(
         value_and_grad_us=mv * 1e6,
-        value_and_grad_in_loop_us=float(np.median(tl)) * 1e6,
+        value_and_grad_in_loop_us=tl * 1e6,
         factorize_us=mf * 1e6,
         solve_us=ms * 1e6,
         factorize_in_grads=mf / mv,
         solve_in_grads=ms / mv,
+        two_loop_memory=m,
+        two_loop_in_loop_us=in_loop(chain_two_loop, x) * 1e6,
+        solve_in_loop_us=in_loop(chain_solve, f0, x) * 1e6,
     )
 
 
@@ -295,6 +322,7 @@ def main(argv=None):
                 total_grad_evals=int(r["grad_evals"].sum() + r["p_step_grad_evals"].sum()),
                 flip_grad_evals=int(r["grad_evals"].sum()),
                 p_step_grad_evals=int(r["p_step_grad_evals"].sum()),
+                flip_iterations=int(r["iterations"].sum()),
                 same_flips_as_reference=first_diff is None,
                 first_differing_event=first_diff,
                 max_margin_diff_common=margin_diff,

@@ -204,7 +204,11 @@ def test_bench_lanes_and_p_search_scripts(tmp_path):
     late = ["--n", "6", "--dry", "0.2", "--cache", str(tmp_path / "late"), "--out", str(out)]
     load("bench_late").main(late + ["--solvers", "plbfgs", "plbfgs:descent_line_search=true"])
     for case in json.loads(out.read_text())["cases"].values():
-        assert case["factorization"]["value_and_grad_in_loop_us"] > 0
+        fc = case["factorization"]
+        assert min(fc[k] for k in ("value_and_grad_in_loop_us", "two_loop_in_loop_us")) > 0
+        assert (
+            fc["solve_in_loop_us"] > 0 and fc["two_loop_memory"] == jc.RelaxOptions().current_memory
+        )
         for row in case["runs"].values():
             assert row["same_flips_as_reference"] and row["events"] >= 1, row
             assert all(b["median_cost_grads"] > 0 for b in row["bands"].values()), row
