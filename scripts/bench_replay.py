@@ -98,7 +98,7 @@ def _compare(lat, prm, gamma, phi, p, u, u_ref) -> dict:
     )
 
 
-def save_state(path: Path, spec: str, u, phi, p_index: int, n_events: int) -> None:
+def save_state(path: Path, run_id: str, spec: str, u, phi, p_index: int, n_events: int) -> None:
     """The replayed state after ``n_events`` flips, for ``--resume-state`` (atomic: a replay
     stopped while writing keeps the previous one)."""
     tmp = path.with_name(path.name + ".tmp.npz")
@@ -109,13 +109,17 @@ def save_state(path: Path, spec: str, u, phi, p_index: int, n_events: int) -> No
         p_index=np.asarray(p_index, dtype=np.int64),
         n_events=np.asarray(n_events, dtype=np.int64),
         spec=np.asarray(spec),
+        run_id=np.asarray(run_id),
     )
     tmp.replace(path)
 
 
-def load_state(path: Path, spec: str) -> dict:
-    """A state written by :func:`save_state`, as the start of a replay with the same spec."""
+def load_state(path: Path, run_id: str, spec: str) -> dict:
+    """A state written by :func:`save_state`, as the start of a replay of the same run with the
+    same spec."""
     z = dict(np.load(path))
+    if str(z["run_id"]) != run_id:
+        raise SystemExit(f"{path}: a state of run {str(z['run_id'])!r}, not {run_id!r}")
     if str(z["spec"]) != spec:
         raise SystemExit(f"{path}: written by spec {str(z['spec'])!r}, not {spec!r}")
     return z
@@ -184,7 +188,7 @@ def replay(
         rows.append(row)
         states.append(u)
         if save is not None:
-            save_state(save, spec, u, phi, k, e + 1)
+            save_state(save, m["run_id"], spec, u, phi, k, e + 1)
         # One line per event on stderr: a long replay stopped early keeps what it measured.
         print(f"{spec} {json.dumps(row)}", file=sys.stderr, flush=True)
     wall = np.array([r["wall_s"] for r in rows])
@@ -248,7 +252,7 @@ def main(argv=None):
     if args.resume_state and (args.start is not None or args.settle_start):
         raise SystemExit("--resume-state starts from its own state: no --start, --settle-start")
     if args.resume_state:
-        start = load_state(args.resume_state, args.solvers[0])
+        start = load_state(args.resume_state, read_manifest(args.run)["run_id"], args.solvers[0])
     else:
         start = checkpoint_at(args.run, args.start)
     if args.events is not None:
