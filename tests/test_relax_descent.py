@@ -127,3 +127,48 @@ def test_lbfgs_hands_back_after_crawl_limit_short_steps():
     assert bool(info.converged) and int(info.iterations) > 3
     x, info = run(lambda q: q / lam, 3)
     assert bool(info.converged) and int(info.iterations) == 1
+
+
+def _two_loop_reference(g, S, Y, rho, count, m, hinv):
+    """The recursion over all ``m`` slots, newest to oldest and back (NumPy)."""
+    newest = (count - 1) % m
+    order = [(newest - j) % m for j in range(m)]
+    q, alphas = g.copy(), []
+    for i in order:
+        alphas.append(rho[i] * (S[i] @ q))
+        q = q - alphas[-1] * Y[i]
+    r = hinv(q)
+    for i, a in zip(order[::-1], alphas[::-1], strict=True):
+        r = r + S[i] * (a - rho[i] * (Y[i] @ r))
+    return -r
+
+
+def test_two_loop_visits_the_stored_pairs_only_and_equals_the_full_recursion():
+    """lbfgs.two_loop skips the slots not filled since the last restart (rho = 0, stale rows
+    kept): the direction is the full recursion's, for every count below, at and above the
+    memory, single and vmapped over lanes with different counts."""
+    from jaxcrack.lbfgs import two_loop
+
+    m, n = 7, 40
+    rng = np.random.default_rng(3)
+    S = rng.standard_normal((m, n))
+    Y = S + 0.3 * rng.standard_normal((m, n))
+    g = rng.standard_normal(n)
+    scale = rng.uniform(0.5, 2.0, n)
+    hinv = lambda q: scale * q  # noqa: E731
+
+    def history(count):
+        # As lbfgs_accept leaves it after a restart: stale rows, rho = 0 beyond the stored.
+        return np.where(np.arange(m) < count, 1.0 / np.sum(S * Y, axis=1), 0.0)
+
+    counts = [0, 1, 3, m - 1, m, m + 4, 3 * m]
+    Sj, Yj = jnp.asarray(S), jnp.asarray(Y)
+    f = jax.jit(lambda g, rho, c: two_loop(g, Sj, Yj, rho, c, m, hinv))
+    for c in counts:
+        rho = history(c)
+        ref = _two_loop_reference(g, S, Y, rho, c, m, hinv)
+        np.testing.assert_allclose(f(g, rho, c), ref, rtol=1e-12, atol=1e-12)
+    rhos = jnp.stack([history(c) for c in counts])
+    batched = jax.vmap(f, in_axes=(None, 0, 0))(g, rhos, jnp.asarray(counts))
+    for b, c in enumerate(counts):
+        np.testing.assert_array_equal(batched[b], f(g, rhos[b], c))

@@ -61,14 +61,27 @@ class LBFGSState(NamedTuple):
 
 
 def two_loop(g, S, Y, rho, count, m, hinv=None):
+    """The L-BFGS direction ``-H g`` ``(n,)`` from the history ``S, Y (m, n)``, ``rho (m,)``
+    with ``count`` pairs stored (slot ``count % m`` is the next), ``H_0 = hinv`` (default: the
+    scaled identity of the newest pair).
+
+    Only the ``min(count, m)`` stored pairs are visited: slots not yet filled since the last
+    restart have ``rho = 0`` and would leave ``q`` and ``r`` unchanged, so the result is the
+    recursion over all ``m`` slots bit for bit, at the cost of the stored pairs only (a round
+    of ``auto-current`` restarts its history at every rebuild, and with 50 slots the empty
+    ones cost as much as an evaluation each few iterations; docs/benchmarks.md, "Where an
+    iteration's time goes")."""
     newest = (count - 1) % m
     order = (newest - jnp.arange(m)) % m  # newest to oldest
+    stored = jnp.minimum(count, m)
 
-    def first(q, i):
+    def first(k, c):
+        q, alphas = c
+        i = order[k]
         a = rho[i] * jnp.vdot(S[i], q)
-        return q - a * Y[i], a
+        return q - a * Y[i], alphas.at[k].set(a)
 
-    q, alphas = lax.scan(first, g, order)
+    q, alphas = lax.fori_loop(0, stored, first, (g, jnp.zeros(m, g.dtype)))
     if hinv is None:
         sy = jnp.vdot(S[newest], Y[newest])
         yy = jnp.vdot(Y[newest], Y[newest])
@@ -77,12 +90,13 @@ def two_loop(g, S, Y, rho, count, m, hinv=None):
     else:
         r = hinv(q)
 
-    def second(r, ia):
-        i, a = ia
+    def second(j, r):
+        k = stored - 1 - j  # oldest to newest
+        i = order[k]
         b = rho[i] * jnp.vdot(Y[i], r)
-        return r + S[i] * (a - b), None
+        return r + S[i] * (alphas[k] - b)
 
-    r, _ = lax.scan(second, r, (order[::-1], alphas[::-1]))
+    r = lax.fori_loop(0, stored, second, r)
     return -r
 
 
