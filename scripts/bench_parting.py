@@ -43,6 +43,7 @@ from jaxcrack.machine import TRANSITIONS  # noqa: E402
 from jaxcrack.mechanics import free_to_full, full_to_free, mechanical_energy  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_lanes import machine, same_flips, serial  # noqa: E402
 from bench_late import CASES  # noqa: E402
 
 
@@ -130,28 +131,13 @@ def solvers_mode(a, lat, prm):
     return report
 
 
-def _run(lat, gammas, prm, opts, machine=None):
-    if machine is None:
-        out = []
-        for g in gammas:
-            r = jc.Runner(lat, g, prm, options=opts)
-            while not r.finished:
-                r.step()
-            out.append(r.results()[0])
-        return out
-    r = jc.Runner(lat, gammas, prm, options=opts, batched=True, machine=machine)
-    while not r.finished:
-        r.step()
-    return r.results()
-
-
 def lanes_mode(a, lat, prm):
     gammas = jnp.stack([jc.random_gamma(s, lat, prm.dgamma) for s in range(a.lanes)])
     opts = jc.RunOptions(
         max_events=a.events, solver=a.solvers[0], p_search=a.p_search, snapshot_every=1
     )
-    serial = _run(lat, gammas, prm, opts)
-    batch = _run(lat, gammas, prm, opts, machine=a.transitions)
+    singles, _ = serial(lat, gammas, prm, opts)
+    batch, _, _ = machine(lat, gammas, prm, opts, transitions=a.transitions)
     report = dict(
         case=a.case,
         n=a.n,
@@ -164,11 +150,9 @@ def lanes_mode(a, lat, prm):
         per_lane=[],
         gaps=[],
     )
-    for b, (rs, rm) in enumerate(zip(serial, batch, strict=True)):
+    for b, (rs, rm) in enumerate(zip(singles, batch, strict=True)):
         es, em = rs.events, rm.events
-        same = rs.n_events == rm.n_events and all(
-            np.array_equal(getattr(es, f), getattr(em, f)) for f in ("cell", "dry", "p_index")
-        )
+        same, _ = same_flips(rs, rm)
         dm = np.abs(es.margin - em.margin) if same else None
         report["per_lane"].append(
             dict(lane=b, same_flips=same, max_margin_diff=None if dm is None else float(dm.max()))
@@ -189,7 +173,7 @@ def lanes_mode(a, lat, prm):
                 pressure_steps_before=int(es.p_index[k] - es.p_index[k - 1]),
                 dry_cells=int(np.sum(np.asarray(phi) > 0.5)),
             )
-            if int(es.p_index[k]) == int(sa.p_index):
+            if rec["pressure_steps_before"] == 0:  # else decided past the snapshot's p
                 tools = state_tools(lat, prm, phi, p)
                 xs = []
                 for s in (sa, sm):
