@@ -14,6 +14,14 @@ A run is named by a *spec*: a solver name, optionally followed by ``:field=value
 same harness compares Newton's linear solver, the switch point and the forcing of the Newton
 direction on whole runs.
 
+``--count-ops`` also counts, event by event, the executed factorisations and solves of both
+preconditioners (the current-stiffness block Cholesky and the FFT operator) and the host
+Newton solves, and reports the counted cost per flip: evaluations plus each of those at its
+measured time in gradient equivalents, which is how issue 11's target counts, free of the
+wall-time noise of a shared machine (it leaves out the L-BFGS two-loop, so the wall-based
+cost stays the upper bound). Counted runs are cached apart; their wall times carry the
+callbacks and are not to compare.
+
 Resumable: each finished run is stored in ``--cache`` (one .npz per case and spec) and not
 recomputed; the summary JSON is rewritten at the end. Wall times of runs taken from the cache
 come from the process that made them (``pid`` in the JSON).
@@ -21,6 +29,7 @@ come from the process that made them (``pid`` in the JSON).
     python scripts/bench_late.py                       # both cases, auto vs auto-current
     python scripts/bench_late.py --cases ip --dry 0.1  # a quicker look
     python scripts/bench_late.py --solvers auto auto:linear_solver=blockchol:auto_switch=100
+    python scripts/bench_late.py --solvers auto-current auto-current:crawl_refresh=5 --count-ops
 """
 
 from __future__ import annotations
@@ -40,49 +49,92 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxcrack as jc  # noqa: E402
-from jaxcrack import blockchol, lbfgs, newton, step  # noqa: E402
+from jaxcrack import blockchol, lbfgs, newton, precond, step  # noqa: E402
 from jaxcrack.mechanics import free_to_full, full_to_free, mechanical_energy  # noqa: E402
-from jaxcrack.solvers import hess_blocks  # noqa: E402
+from jaxcrack.solvers import hess_blocks, preconditioner_factor  # noqa: E402
 
 CASES = {
     "ip": dict(K=1e4, G=1e3, dgamma=1e-2),
     "fig2": dict(K=1e5, G=2e4, dgamma=1e-3),
 }
 
-# Executed block-Cholesky factorisations and SuperLU host solves, while counting() is on.
-COUNTS = {"factorisations": 0, "host_solves": 0}
+# Executed block-Cholesky factorisations and block solves of the current-stiffness
+# preconditioner, factorisations and solves of the FFT (uniform-state) preconditioner, SuperLU
+# host solves and their host seconds, while counting() is on.
+COUNTS = {
+    "factorisations": 0,
+    "solves": 0,
+    "fft_factorisations": 0,
+    "fft_solves": 0,
+    "host_solves": 0,
+    "host_solve_s": 0.0,
+}
+
+
+def _bump(key):
+    def bump(_):
+        COUNTS[key] += 1
+
+    return bump
 
 
 def counting():
-    """Wrap ``blockchol.factorize`` and the SuperLU host solver (module attributes, looked up at
-    trace time) so that every executed one increments :data:`COUNTS`; returns the function
-    that unwraps. The compiled steps are cached per lattice and options, and a step compiled
-    before the wrap would count nothing, so that cache is cleared on both sides."""
-    fac, host = blockchol.factorize, newton._host_solver
+    """Wrap ``blockchol.factorize``, ``blockchol.apply_inverse``, ``precond.factorize``,
+    ``precond.apply_inverse`` and the SuperLU host solver (module attributes, looked up at
+    trace time) so that every executed one increments
+    :data:`COUNTS` (a host solve also adds its seconds, timed where it runs); returns the
+    function that unwraps. The compiled steps are cached per lattice and options, and a step
+    compiled before the wrap would count nothing, so those caches are cleared on both sides.
+    Each count is a host callback (tens of microseconds), so a counted run's wall time is not
+    one to compare."""
+    fac, inv, host = blockchol.factorize, blockchol.apply_inverse, newton._host_solver
+    pfac, pinv = precond.factorize, precond.apply_inverse
 
     def counted_factorize(lattice, k_elem, ridge):
         f = fac(lattice, k_elem, ridge)
-        jax.debug.callback(
-            lambda _: COUNTS.__setitem__("factorisations", COUNTS["factorisations"] + 1),
-            f.G[0, 0, 0],
-        )
+        jax.debug.callback(_bump("factorisations"), f.G[0, 0, 0])
         return f
+
+    def counted_inverse(lattice, f, g):
+        x = inv(lattice, f, g)
+        jax.debug.callback(_bump("solves"), x[0])
+        return x
+
+    def counted_pfactorize(lattice, H_strip, *a, **k):
+        f = pfac(lattice, H_strip, *a, **k)
+        jax.debug.callback(_bump("fft_factorisations"), jax.tree_util.tree_leaves(f)[0])
+        return f
+
+    def counted_pinverse(lattice, f, g):
+        x = pinv(lattice, f, g)
+        jax.debug.callback(_bump("fft_solves"), x[0])
+        return x
 
     def counted_host(lattice):
         solve = host(lattice)
 
         def run(kdata, g, ridge):
+            t = time.perf_counter()
+            x = solve(kdata, g, ridge)
             COUNTS["host_solves"] += 1
-            return solve(kdata, g, ridge)
+            COUNTS["host_solve_s"] += time.perf_counter() - t
+            return x
 
         return run
 
-    step._compiled_advance.cache_clear()
-    blockchol.factorize, newton._host_solver = counted_factorize, counted_host
+    def clear():
+        step._compiled_advance.cache_clear()
+        newton._SOLVER_CACHE.clear()
+
+    clear()
+    blockchol.factorize, blockchol.apply_inverse = counted_factorize, counted_inverse
+    newton._host_solver = counted_host
+    precond.factorize, precond.apply_inverse = counted_pfactorize, counted_pinverse
 
     def undo():
-        blockchol.factorize, newton._host_solver = fac, host
-        step._compiled_advance.cache_clear()
+        blockchol.factorize, blockchol.apply_inverse, newton._host_solver = fac, inv, host
+        precond.factorize, precond.apply_inverse = pfac, pinv
+        clear()
 
     return undo
 
@@ -111,11 +163,28 @@ def relax_options(spec: str) -> jc.RelaxOptions:
     return jc.RelaxOptions(name, **kw)
 
 
-def run_one(case, spec, n, dry, seed, cache: Path):
-    f = cache / f"{case}-{n}x{n}-s{seed}-dry{dry:g}-{spec.replace(':', '_')}.npz"
+def run_one(case, spec, n, dry, seed, cache: Path, count=False):
+    """One run; with ``count`` the executed factorisations, block solves and host solves of
+    every step are recorded too (:func:`counting`), and the run is cached apart."""
+    name = f"{case}-{n}x{n}-s{seed}-dry{dry:g}-{spec.replace(':', '_')}"
+    f = cache / (name + ("-counted" if count else "") + ".npz")
     if f.exists():
         z = np.load(f)
         return {k: z[k] for k in z.files}
+    undo = counting() if count else None
+    try:
+        out = _run(case, spec, n, dry, seed, count)
+    finally:
+        if undo is not None:
+            undo()
+    cache.mkdir(parents=True, exist_ok=True)
+    tmp = f.with_suffix(".tmp.npz")
+    np.savez(tmp, **out)
+    tmp.replace(f)
+    return out
+
+
+def _run(case, spec, n, dry, seed, count):
     lat = jc.TriangularLattice(n, n)
     prm = jc.Params(**CASES[case])
     gamma = jc.random_gamma(seed, lat, prm.dgamma)
@@ -126,11 +195,19 @@ def run_one(case, spec, n, dry, seed, cache: Path):
     # counts: a factorisation, a block solve or a host Newton direction costs time that the
     # gradient count does not show.
     event_wall = []
+    # Counts per event: what the steps since the last event executed.
+    event_ops = {k: [] for k in COUNTS}
+    seen = dict(COUNTS)
     t0 = time.perf_counter()
     while not runner.finished:
         t = time.perf_counter()
         if runner.step():
             event_wall.append(time.perf_counter() - t)
+            if count:
+                jax.effects_barrier()
+                for k in COUNTS:
+                    event_ops[k].append(COUNTS[k] - seen[k])
+                seen = dict(COUNTS)
     wall = time.perf_counter() - t0
     res = runner.results()[0]
     ev, ob = res.events, res.observables
@@ -151,20 +228,42 @@ def run_one(case, spec, n, dry, seed, cache: Path):
         phi=res.phi,
         p=np.asarray(res.p),
     )
-    cache.mkdir(parents=True, exist_ok=True)
-    tmp = f.with_suffix(".tmp.npz")
-    np.savez(tmp, **out)
-    tmp.replace(f)
+    if count:
+        out.update({f"event_{k}": np.asarray(v) for k, v in event_ops.items()})
     return out
 
 
-def bands(r, grad_s=None):
+def counted_cost(r, fc):
+    """Cost of each event in gradient equivalents from the counts of a counted run (None
+    otherwise): its evaluations (flip and pressure steps) plus each factorisation, block solve
+    and host solve at its measured time over the in-loop time of one evaluation (``fc``,
+    :func:`factor_cost`), as issue 11's target counts them. Unlike the wall-based cost it
+    leaves out the L-BFGS two-loop and the stages' own logic, so it is the lower bound of the
+    two."""
+    if "event_factorisations" not in r or r["event_factorisations"].shape != r["grad_evals"].shape:
+        return None
+    grad_us = fc["value_and_grad_in_loop_us"]
+    return (
+        r["grad_evals"]
+        + r["p_step_grad_evals"]
+        + r["event_factorisations"] * fc["factorize_us"] / grad_us
+        + r["event_solves"] * fc["solve_in_loop_us"] / grad_us
+        + r["event_fft_factorisations"] * fc["fft_factorize_in_loop_us"] / grad_us
+        + r["event_fft_solves"] * fc["fft_solve_in_loop_us"] / grad_us
+        + r["event_host_solve_s"] * 1e6 / grad_us
+    )
+
+
+def bands(r, grad_s=None, fc=None):
     """Per dry-fraction band: events, median and mean gradient evaluations, median iterations
     and, given the in-loop time of one value-and-gradient evaluation ``grad_s``, the median
     wall time per event in gradient equivalents (``median_cost_grads``: factorisations, block
-    solves and host Newton directions counted at their wall time, as issue 11's target asks)."""
+    solves and host Newton directions counted at their wall time, as issue 11's target asks).
+    For a counted run and the unit costs ``fc``, also the median counted cost
+    (``median_counted_cost_grads``, :func:`counted_cost`) and the band's totals of each count."""
     out = {}
     wall = r.get("event_wall_s")
+    counted = counted_cost(r, fc) if fc else None
     for lo, hi in BANDS:
         sel = (r["dry_fraction"] > lo) & (r["dry_fraction"] <= hi)
         if lo == 0.0:
@@ -178,6 +277,12 @@ def bands(r, grad_s=None):
             )
             if grad_s and wall is not None and wall.shape == r["grad_evals"].shape:
                 out[f"{lo:g}-{hi:g}"]["median_cost_grads"] = float(np.median(wall[sel]) / grad_s)
+            if counted is not None:
+                b = out[f"{lo:g}-{hi:g}"]
+                b["median_counted_cost_grads"] = float(np.median(counted[sel]))
+                b["iterations"] = int(r["iterations"][sel].sum())
+                for k in COUNTS:
+                    b[k] = float(r[f"event_{k}"][sel].sum())
     return out
 
 
@@ -251,6 +356,20 @@ def factor_cost(n, case, rounds=20):
             times.append((time.perf_counter() - t) / 100)
         return float(np.median(times))
 
+    # The FFT preconditioner of auto's first stage: its factorisation and one solve.
+    pf = jax.jit(lambda x: preconditioner_factor(lat, p, prm, x))
+    pf0 = pf(x)
+
+    @jax.jit
+    def chain_pfac(x):
+        step = lambda i, x: x + 1e-12 * jax.tree_util.tree_leaves(pf(x))[0].real.ravel()[0]  # noqa: E731
+        return jax.lax.fori_loop(0, 100, step, x)
+
+    @jax.jit
+    def chain_psolve(f, x):
+        step = lambda i, x: x + 1e-12 * precond.apply_inverse(lat, f, x)  # noqa: E731
+        return jax.lax.fori_loop(0, 100, step, x)
+
     tl = in_loop(chain, x)
     return dict(
         value_and_grad_us=mv * 1e6,
@@ -262,6 +381,8 @@ def factor_cost(n, case, rounds=20):
         two_loop_memory=m,
         two_loop_in_loop_us=in_loop(chain_two_loop, x) * 1e6,
         solve_in_loop_us=in_loop(chain_solve, f0, x) * 1e6,
+        fft_factorize_in_loop_us=in_loop(chain_pfac, x) * 1e6,
+        fft_solve_in_loop_us=in_loop(chain_psolve, pf0, x) * 1e6,
     )
 
 
@@ -279,6 +400,12 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--cache", default="scripts/.cache/bench_late")
     ap.add_argument("--out", default="docs/benchmarks/late_stage.json")
+    ap.add_argument(
+        "--count-ops",
+        action="store_true",
+        help="count the factorisations, block solves and host solves of every event and "
+        "report the counted cost per flip (host callbacks: its wall times are not to compare)",
+    )
     args = ap.parse_args(argv)
     cache = Path(args.cache)
     solvers = [x for s in args.solvers for x in s.split(",")]
@@ -289,7 +416,7 @@ def main(argv=None):
         runs = {}
         for s in solvers:
             print(f"[{case}] {s} ...", flush=True)
-            runs[s] = run_one(case, s, args.n, args.dry, args.seed, cache)
+            runs[s] = run_one(case, s, args.n, args.dry, args.seed, cache, args.count_ops)
             r = runs[s]
             print(
                 f"[{case}] {s}: {len(r['cell'])} events, {float(r['wall_s']):.1f} s, "
@@ -326,8 +453,14 @@ def main(argv=None):
                 same_flips_as_reference=first_diff is None,
                 first_differing_event=first_diff,
                 max_margin_diff_common=margin_diff,
-                bands=bands(r, grad_s),
+                bands=bands(r, grad_s, fc),
             )
+            cost = counted_cost(r, fc)
+            if cost is not None:
+                rows[s].update(
+                    {k: float(r[f"event_{k}"].sum()) for k in COUNTS},
+                    counted_cost_grads=float(cost.sum()),
+                )
             print(f"[{case}] {s}: {json.dumps(rows[s], indent=None)}", flush=True)
         summary["cases"][case] = dict(params=CASES[case], runs=rows)
         summary["cases"][case]["factorization"] = fc

@@ -199,19 +199,30 @@ def test_bench_lanes_and_p_search_scripts(tmp_path):
     assert res["meta"]["backend"] == jax.default_backend()
     # The whole-run harness (scripts/bench_late.py): a spec equal to the default options names
     # the same run, so the flips agree; every band reports its cost per event in gradient
-    # equivalents (wall time per event over the in-loop time of one gradient evaluation).
+    # equivalents (wall time per event over the in-loop time of one gradient evaluation) and,
+    # with --count-ops, the counted cost: plbfgs applies its FFT preconditioner at least once
+    # per iteration, so the counts can not be empty, and the cost is at least the evaluations.
     out = tmp_path / "late.json"
     late = ["--n", "6", "--dry", "0.2", "--cache", str(tmp_path / "late"), "--out", str(out)]
-    load("bench_late").main(late + ["--solvers", "plbfgs", "plbfgs:descent_line_search=true"])
+    specs = ["--solvers", "plbfgs", "plbfgs:descent_line_search=true", "--count-ops"]
+    load("bench_late").main(late + specs)
     for case in json.loads(out.read_text())["cases"].values():
         fc = case["factorization"]
         assert min(fc[k] for k in ("value_and_grad_in_loop_us", "two_loop_in_loop_us")) > 0
         assert (
             fc["solve_in_loop_us"] > 0 and fc["two_loop_memory"] == jc.RelaxOptions().current_memory
         )
+        assert fc["fft_solve_in_loop_us"] > 0 and fc["fft_factorize_in_loop_us"] > 0
         for row in case["runs"].values():
             assert row["same_flips_as_reference"] and row["events"] >= 1, row
             assert all(b["median_cost_grads"] > 0 for b in row["bands"].values()), row
+            assert row["fft_solves"] >= row["flip_iterations"] > 0, row
+            assert row["fft_factorisations"] >= row["events"] and row["factorisations"] == 0, row
+            assert row["counted_cost_grads"] > row["total_grad_evals"], row
+            assert all(
+                b["median_counted_cost_grads"] >= b["median_grad_evals"]
+                for b in row["bands"].values()
+            ), row
 
 
 def test_bench_replay_repeats_the_runs_relaxations(tmp_path):
