@@ -58,12 +58,14 @@ CASES = {
     "fig2": dict(K=1e5, G=2e4, dgamma=1e-3),
 }
 
-# Executed block-Cholesky factorisations and block solves of the current-stiffness
-# preconditioner, factorisations and solves of the FFT (uniform-state) preconditioner, SuperLU
-# host solves and their host seconds, while counting() is on.
+# Executed block-Cholesky factorisations, block solves and block matrix-vector products (the
+# current-stiffness preconditioner; the "blockchol" Newton direction, whose CG steps each make
+# one solve and one product), factorisations and solves of the FFT (uniform-state)
+# preconditioner, SuperLU host solves and their host seconds, while counting() is on.
 COUNTS = {
     "factorisations": 0,
     "solves": 0,
+    "matvecs": 0,
     "fft_factorisations": 0,
     "fft_solves": 0,
     "host_solves": 0,
@@ -79,21 +81,27 @@ def _bump(key):
 
 
 def counting():
-    """Wrap ``blockchol.factorize``, ``blockchol.apply_inverse``, ``precond.factorize``,
-    ``precond.apply_inverse`` and the SuperLU host solver (module attributes, looked up at
-    trace time) so that every executed one increments
-    :data:`COUNTS` (a host solve also adds its seconds, timed where it runs); returns the
-    function that unwraps. The compiled steps are cached per lattice and options, and a step
-    compiled before the wrap would count nothing, so those caches are cleared on both sides.
-    Each count is a host callback (tens of microseconds), so a counted run's wall time is not
-    one to compare."""
-    fac, inv, host = blockchol.factorize, blockchol.apply_inverse, newton._host_solver
+    """Wrap ``blockchol.factorize_blocks``, ``blockchol.apply_inverse``, ``blockchol.matvec``,
+    ``precond.factorize``, ``precond.apply_inverse`` and the SuperLU host solver (module
+    attributes, looked up at trace time, also by the calls inside their own modules) so that
+    every executed one increments :data:`COUNTS` (a host solve also adds its seconds, timed
+    where it runs); returns the function that unwraps. The compiled steps are cached per
+    lattice and options, and a step compiled before the wrap would count nothing, so those
+    caches are cleared on both sides. Each count is a host callback (tens of microseconds), so
+    a counted run's wall time is not one to compare."""
+    fac, inv, host = blockchol.factorize_blocks, blockchol.apply_inverse, newton._host_solver
+    mv = blockchol.matvec
     pfac, pinv = precond.factorize, precond.apply_inverse
 
-    def counted_factorize(lattice, k_elem, ridge):
-        f = fac(lattice, k_elem, ridge)
+    def counted_factorize(lattice, D, L, ridge):
+        f = fac(lattice, D, L, ridge)
         jax.debug.callback(_bump("factorisations"), f.G[0, 0, 0])
         return f
+
+    def counted_matvec(D, L, x):
+        y = mv(D, L, x)
+        jax.debug.callback(_bump("matvecs"), y[0])
+        return y
 
     def counted_inverse(lattice, f, g):
         x = inv(lattice, f, g)
@@ -127,12 +135,14 @@ def counting():
         newton._SOLVER_CACHE.clear()
 
     clear()
-    blockchol.factorize, blockchol.apply_inverse = counted_factorize, counted_inverse
+    blockchol.factorize_blocks, blockchol.apply_inverse = counted_factorize, counted_inverse
+    blockchol.matvec = counted_matvec
     newton._host_solver = counted_host
     precond.factorize, precond.apply_inverse = counted_pfactorize, counted_pinverse
 
     def undo():
-        blockchol.factorize, blockchol.apply_inverse, newton._host_solver = fac, inv, host
+        blockchol.factorize_blocks, blockchol.apply_inverse, newton._host_solver = fac, inv, host
+        blockchol.matvec = mv
         precond.factorize, precond.apply_inverse = pfac, pinv
         clear()
 
@@ -242,16 +252,19 @@ def counted_cost(r, fc):
     two."""
     if "event_factorisations" not in r or r["event_factorisations"].shape != r["grad_evals"].shape:
         return None
-    grad_us = fc["value_and_grad_in_loop_us"]
-    return (
-        r["grad_evals"]
-        + r["p_step_grad_evals"]
-        + r["event_factorisations"] * fc["factorize_us"] / grad_us
-        + r["event_solves"] * fc["solve_in_loop_us"] / grad_us
-        + r["event_fft_factorisations"] * fc["fft_factorize_in_loop_us"] / grad_us
-        + r["event_fft_solves"] * fc["fft_solve_in_loop_us"] / grad_us
-        + r["event_host_solve_s"] * 1e6 / grad_us
+    unit_us = dict(
+        factorisations=fc["factorize_us"],
+        solves=fc["solve_in_loop_us"],
+        matvecs=fc["matvec_in_loop_us"],
+        fft_factorisations=fc["fft_factorize_in_loop_us"],
+        fft_solves=fc["fft_solve_in_loop_us"],
+        host_solve_s=1e6,
     )
+    cost = (r["grad_evals"] + r["p_step_grad_evals"]).astype(float)
+    for k, us in unit_us.items():
+        if f"event_{k}" in r:  # runs counted before a count was added lack it
+            cost = cost + r[f"event_{k}"] * us / fc["value_and_grad_in_loop_us"]
+    return cost
 
 
 def bands(r, grad_s=None, fc=None):
@@ -282,7 +295,8 @@ def bands(r, grad_s=None, fc=None):
                 b["median_counted_cost_grads"] = float(np.median(counted[sel]))
                 b["iterations"] = int(r["iterations"][sel].sum())
                 for k in COUNTS:
-                    b[k] = float(r[f"event_{k}"][sel].sum())
+                    if f"event_{k}" in r:
+                        b[k] = float(r[f"event_{k}"][sel].sum())
     return out
 
 
@@ -342,6 +356,13 @@ def factor_cost(n, case, rounds=20):
         step = lambda i, x: x + 1e-12 * lbfgs.two_loop(x, S, Y, rho, count, m)  # noqa: E731
         return jax.lax.fori_loop(0, 100, step, x)
 
+    D, L = blockchol.assemble(lat, hess_blocks(lat, prm)(x))
+
+    @jax.jit
+    def chain_matvec(x):
+        step = lambda i, x: x + 1e-12 * blockchol.matvec(D, L, x)  # noqa: E731
+        return jax.lax.fori_loop(0, 100, step, x)
+
     @jax.jit
     def chain_solve(f, x):
         step = lambda i, x: x + 1e-12 * blockchol.apply_inverse(lat, f, x)  # noqa: E731
@@ -381,6 +402,7 @@ def factor_cost(n, case, rounds=20):
         two_loop_memory=m,
         two_loop_in_loop_us=in_loop(chain_two_loop, x) * 1e6,
         solve_in_loop_us=in_loop(chain_solve, f0, x) * 1e6,
+        matvec_in_loop_us=in_loop(chain_matvec, x) * 1e6,
         fft_factorize_in_loop_us=in_loop(chain_pfac, x) * 1e6,
         fft_solve_in_loop_us=in_loop(chain_psolve, pf0, x) * 1e6,
     )
@@ -458,7 +480,7 @@ def main(argv=None):
             cost = counted_cost(r, fc)
             if cost is not None:
                 rows[s].update(
-                    {k: float(r[f"event_{k}"].sum()) for k in COUNTS},
+                    {k: float(r[f"event_{k}"].sum()) for k in COUNTS if f"event_{k}" in r},
                     counted_cost_grads=float(cost.sum()),
                 )
             print(f"[{case}] {s}: {json.dumps(rows[s], indent=None)}", flush=True)
