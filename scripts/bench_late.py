@@ -15,12 +15,13 @@ same harness compares Newton's linear solver, the switch point and the forcing o
 direction on whole runs.
 
 ``--count-ops`` also counts, event by event, the executed factorisations and solves of both
-preconditioners (the current-stiffness block Cholesky and the FFT operator) and the host
-Newton solves, and reports the counted cost per flip: evaluations plus each of those at its
-measured time in gradient equivalents, which is how issue 11's target counts, free of the
-wall-time noise of a shared machine (it leaves out the L-BFGS two-loop, so the wall-based
-cost stays the upper bound). Counted runs are cached apart; their wall times carry the
-callbacks and are not to compare.
+preconditioners (the current-stiffness block Cholesky and the FFT operator), the block
+products and host Newton solves, and the curvature pairs the L-BFGS two-loops visited, and
+reports the counted cost per flip: evaluations plus each of those at its measured in-loop
+time in gradient equivalents, which is how issue 11's target counts, free of the wall-time
+noise of a shared machine (it leaves out the line searches' and stages' own logic, so the
+wall-based cost stays the upper bound). Counted runs are cached apart; their wall times carry
+the callbacks and are not to compare.
 
 Resumable: each finished run is stored in ``--cache`` (one .npz per case and spec) and not
 recomputed; the summary JSON is rewritten at the end. Wall times of runs taken from the cache
@@ -61,7 +62,8 @@ CASES = {
 # Executed block-Cholesky factorisations, block solves and block matrix-vector products (the
 # current-stiffness preconditioner; the "blockchol" Newton direction, whose CG steps each make
 # one solve and one product), factorisations and solves of the FFT (uniform-state)
-# preconditioner, SuperLU host solves and their host seconds, while counting() is on.
+# preconditioner, SuperLU host solves and their host seconds, and the curvature pairs that the
+# L-BFGS two-loop recursions visited, while counting() is on.
 COUNTS = {
     "factorisations": 0,
     "solves": 0,
@@ -70,6 +72,7 @@ COUNTS = {
     "fft_solves": 0,
     "host_solves": 0,
     "host_solve_s": 0.0,
+    "two_loop_pairs": 0,
 }
 
 
@@ -82,7 +85,8 @@ def _bump(key):
 
 def counting():
     """Wrap ``blockchol.factorize_blocks``, ``blockchol.apply_inverse``, ``blockchol.matvec``,
-    ``precond.factorize``, ``precond.apply_inverse`` and the SuperLU host solver (module
+    ``precond.factorize``, ``precond.apply_inverse``, ``lbfgs.two_loop`` (which adds the pairs it
+    visits) and the SuperLU host solver (module
     attributes, looked up at trace time, also by the calls inside their own modules) so that
     every executed one increments :data:`COUNTS` (a host solve also adds its seconds, timed
     where it runs); returns the function that unwraps. The compiled steps are cached per
@@ -92,6 +96,7 @@ def counting():
     fac, inv, host = blockchol.factorize_blocks, blockchol.apply_inverse, newton._host_solver
     mv = blockchol.matvec
     pfac, pinv = precond.factorize, precond.apply_inverse
+    two = lbfgs.two_loop
 
     def counted_factorize(lattice, D, L, ridge):
         f = fac(lattice, D, L, ridge)
@@ -118,6 +123,15 @@ def counting():
         jax.debug.callback(_bump("fft_solves"), x[0])
         return x
 
+    def counted_two_loop(g, S, Y, rho, count, m, hinv=None):
+        d = two(g, S, Y, rho, count, m, hinv)
+
+        def add(n):
+            COUNTS["two_loop_pairs"] += int(n)
+
+        jax.debug.callback(add, jnp.minimum(count, m))
+        return d
+
     def counted_host(lattice):
         solve = host(lattice)
 
@@ -139,11 +153,13 @@ def counting():
     blockchol.matvec = counted_matvec
     newton._host_solver = counted_host
     precond.factorize, precond.apply_inverse = counted_pfactorize, counted_pinverse
+    lbfgs.two_loop = counted_two_loop
 
     def undo():
         blockchol.factorize_blocks, blockchol.apply_inverse, newton._host_solver = fac, inv, host
         blockchol.matvec = mv
         precond.factorize, precond.apply_inverse = pfac, pinv
+        lbfgs.two_loop = two
         clear()
 
     return undo
@@ -245,11 +261,11 @@ def _run(case, spec, n, dry, seed, count):
 
 def counted_cost(r, fc):
     """Cost of each event in gradient equivalents from the counts of a counted run (None
-    otherwise): its evaluations (flip and pressure steps) plus each factorisation, block solve
-    and host solve at its measured time over the in-loop time of one evaluation (``fc``,
-    :func:`factor_cost`), as issue 11's target counts them. Unlike the wall-based cost it
-    leaves out the L-BFGS two-loop and the stages' own logic, so it is the lower bound of the
-    two."""
+    otherwise): its evaluations (flip and pressure steps) plus each factorisation, solve,
+    block product and host solve at its measured time over the in-loop time of one evaluation
+    (``fc``, :func:`factor_cost`), as issue 11's target counts them, and the L-BFGS two-loop
+    recursions at the in-loop time of a full one per pair. It leaves out the line searches'
+    and stages' own logic, so it is the lower bound of the two costs."""
     if "event_factorisations" not in r or r["event_factorisations"].shape != r["grad_evals"].shape:
         return None
     unit_us = dict(
@@ -258,7 +274,8 @@ def counted_cost(r, fc):
         matvecs=fc["matvec_in_loop_us"],
         fft_factorisations=fc["fft_factorize_in_loop_us"],
         fft_solves=fc["fft_solve_in_loop_us"],
-        host_solve_s=1e6,
+        host_solves=fc["host_solve_us"],
+        two_loop_pairs=fc["two_loop_in_loop_us"] / fc["two_loop_memory"],
     )
     cost = (r["grad_evals"] + r["p_step_grad_evals"]).astype(float)
     for k, us in unit_us.items():
@@ -377,6 +394,18 @@ def factor_cost(n, case, rounds=20):
             times.append((time.perf_counter() - t) / 100)
         return float(np.median(times))
 
+    # One host Newton direction (SciPy SuperLU through the callback, assembly included), the
+    # Newton stages' default: a unit measured here rather than the seconds a counted run
+    # timed, which a busy machine inflates.
+    k0 = hess_blocks(lat, prm)(x)
+    hsolve = jax.jit(lambda k, g: newton.sparse_solve(lat, k, g, 1e-10))
+    jax.block_until_ready(hsolve(k0, x))
+    th = []
+    for _ in range(rounds // 2):
+        t = time.perf_counter()
+        jax.block_until_ready(hsolve(k0, x))
+        th.append(time.perf_counter() - t)
+
     # The FFT preconditioner of auto's first stage: its factorisation and one solve.
     pf = jax.jit(lambda x: preconditioner_factor(lat, p, prm, x))
     pf0 = pf(x)
@@ -403,6 +432,7 @@ def factor_cost(n, case, rounds=20):
         two_loop_in_loop_us=in_loop(chain_two_loop, x) * 1e6,
         solve_in_loop_us=in_loop(chain_solve, f0, x) * 1e6,
         matvec_in_loop_us=in_loop(chain_matvec, x) * 1e6,
+        host_solve_us=float(np.median(th)) * 1e6,
         fft_factorize_in_loop_us=in_loop(chain_pfac, x) * 1e6,
         fft_solve_in_loop_us=in_loop(chain_psolve, pf0, x) * 1e6,
     )

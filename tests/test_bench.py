@@ -212,7 +212,8 @@ def test_bench_lanes_and_p_search_scripts(tmp_path):
         assert (
             fc["solve_in_loop_us"] > 0 and fc["two_loop_memory"] == jc.RelaxOptions().current_memory
         )
-        assert fc["fft_solve_in_loop_us"] > 0 and fc["fft_factorize_in_loop_us"] > 0
+        units = ("fft_solve_in_loop_us", "fft_factorize_in_loop_us", "matvec_in_loop_us")
+        assert min(fc[k] for k in (*units, "host_solve_us")) > 0, fc
         for row in case["runs"].values():
             assert row["same_flips_as_reference"] and row["events"] >= 1, row
             assert all(b["median_cost_grads"] > 0 for b in row["bands"].values()), row
