@@ -85,14 +85,13 @@ def _bump(key):
 
 def counting():
     """Wrap ``blockchol.factorize_blocks``, ``blockchol.apply_inverse``, ``blockchol.matvec``,
-    ``precond.factorize``, ``precond.apply_inverse``, ``lbfgs.two_loop`` (which adds the pairs it
-    visits) and the SuperLU host solver (module
-    attributes, looked up at trace time, also by the calls inside their own modules) so that
-    every executed one increments :data:`COUNTS` (a host solve also adds its seconds, timed
-    where it runs); returns the function that unwraps. The compiled steps are cached per
-    lattice and options, and a step compiled before the wrap would count nothing, so those
-    caches are cleared on both sides. Each count is a host callback (tens of microseconds), so
-    a counted run's wall time is not one to compare."""
+    ``precond.factorize``, ``precond.apply_inverse``, ``lbfgs.two_loop`` (which adds the pairs
+    it visits) and the SuperLU host solver (module attributes, looked up at trace time, also by
+    the calls inside their own modules) so that every executed one increments :data:`COUNTS` (a
+    host solve also adds its seconds, timed where it runs); returns the function that unwraps.
+    The compiled steps are cached per lattice and options, and a step compiled before the wrap
+    would count nothing, so those caches are cleared on both sides. Each count is a host
+    callback (tens of microseconds), so a counted run's wall time is not one to compare."""
     fac, inv, host = blockchol.factorize_blocks, blockchol.apply_inverse, newton._host_solver
     mv = blockchol.matvec
     pfac, pinv = precond.factorize, precond.apply_inverse
@@ -190,8 +189,8 @@ def relax_options(spec: str) -> jc.RelaxOptions:
 
 
 def run_one(case, spec, n, dry, seed, cache: Path, count=False):
-    """One run; with ``count`` the executed factorisations, block solves and host solves of
-    every step are recorded too (:func:`counting`), and the run is cached apart."""
+    """One run; with ``count`` what every event executed (:data:`COUNTS`, :func:`counting`) is
+    recorded too, and the run is cached apart."""
     name = f"{case}-{n}x{n}-s{seed}-dry{dry:g}-{spec.replace(':', '_')}"
     f = cache / (name + ("-counted" if count else "") + ".npz")
     if f.exists():
