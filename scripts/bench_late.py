@@ -268,7 +268,7 @@ def counted_cost(r, fc):
     if "event_factorisations" not in r or r["event_factorisations"].shape != r["grad_evals"].shape:
         return None
     unit_us = dict(
-        factorisations=fc["factorize_us"],
+        factorisations=fc["factorize_in_loop_us"],
         solves=fc["solve_in_loop_us"],
         matvecs=fc["matvec_in_loop_us"],
         fft_factorisations=fc["fft_factorize_in_loop_us"],
@@ -405,6 +405,14 @@ def factor_cost(n, case, rounds=20):
         jax.block_until_ready(hsolve(k0, x))
         th.append(time.perf_counter() - t)
 
+    # A current-stiffness factorisation (element Hessians included) inside compiled code: a
+    # dispatched one also allocates and returns its 3 MB of factors (32x32), which made it
+    # 2-3x dearer than inside the relaxations. Each round feeds the next, so none is hoisted.
+    @jax.jit
+    def chain_fac(x):
+        step = lambda i, x: x + 1e-30 * fac(x).G[0, 0, 0]  # noqa: E731
+        return jax.lax.fori_loop(0, 100, step, x)
+
     # The FFT preconditioner of auto's first stage: its factorisation and one solve.
     pf = jax.jit(lambda x: preconditioner_factor(lat, p, prm, x))
     pf0 = pf(x)
@@ -431,6 +439,7 @@ def factor_cost(n, case, rounds=20):
         two_loop_in_loop_us=in_loop(chain_two_loop, x) * 1e6,
         solve_in_loop_us=in_loop(chain_solve, f0, x) * 1e6,
         matvec_in_loop_us=in_loop(chain_matvec, x) * 1e6,
+        factorize_in_loop_us=in_loop(chain_fac, x) * 1e6,
         host_solve_us=float(np.median(th)) * 1e6,
         fft_factorize_in_loop_us=in_loop(chain_pfac, x) * 1e6,
         fft_solve_in_loop_us=in_loop(chain_psolve, pf0, x) * 1e6,
