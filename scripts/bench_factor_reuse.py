@@ -153,7 +153,11 @@ def replay(lat, gamma, prm, ro, start, res):
 
 
 def summarize(rows, steps, unit, res, ok):
-    fac, solve = unit["factorize_in_grads"], unit["solve_in_grads"]
+    # Both at their in-loop time, as the evaluations: session 16 used the dispatched ratios
+    # (factorisation 35-43 evaluations), which put a factorisation at half its cost inside
+    # the compiled step (74-84) and made reuse look like a wash.
+    g_us = unit["value_and_grad_in_loop_us"]
+    fac, solve = unit["factorize_in_loop_us"] / g_us, unit["solve_in_loop_us"] / g_us
     a = {k: np.array([r[k] for r in rows]) for k in rows[0] if k != "kind"}
     # A relaxation whose warm start already meets gtol builds no factorisation.
     iterates = a["fresh_iterations"] > 0

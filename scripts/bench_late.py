@@ -433,6 +433,8 @@ def factor_cost(n, case, rounds=20):
         value_and_grad_in_loop_us=tl * 1e6,
         factorize_us=mf * 1e6,
         solve_us=ms * 1e6,
+        # Dispatched calls over dispatched evaluations (kept for older JSON); the costs inside
+        # compiled code are the *_in_loop_us fields over value_and_grad_in_loop_us.
         factorize_in_grads=mf / mv,
         solve_in_grads=ms / mv,
         two_loop_memory=m,
