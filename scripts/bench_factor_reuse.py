@@ -155,7 +155,7 @@ def replay(lat, gamma, prm, ro, start, res):
 def summarize(rows, steps, unit, res, ok):
     # Both at their in-loop time, as the evaluations: session 16 used the dispatched ratios
     # (factorisation 35-43 evaluations), which put a factorisation at half its cost inside
-    # the compiled step (74-84) and made reuse look like a wash.
+    # the compiled step (58-84) and made reuse look like a wash.
     g_us = unit["value_and_grad_in_loop_us"]
     fac, solve = unit["factorize_in_loop_us"] / g_us, unit["solve_in_loop_us"] / g_us
     a = {k: np.array([r[k] for r in rows]) for k in rows[0] if k != "kind"}

@@ -317,7 +317,9 @@ def bands(r, grad_s=None, fc=None):
 
 
 def factor_cost(n, case, rounds=20):
-    """Wall time of one auto-current factorisation (+ one solve) in value-and-grad units."""
+    """Unit costs for the harness: one evaluation (dispatched and inside a compiled loop), an
+    auto-current factorisation and block solve, a host Newton solve, a two-loop, a block product
+    and the FFT preconditioner's factorisation and solve; times in microseconds."""
     lat = jc.TriangularLattice(n, n)
     prm = jc.Params(**CASES[case])
     p = float(jc.analytic.onset_pressure(prm.K, prm.G, prm.dgamma))
@@ -337,9 +339,15 @@ def factor_cost(n, case, rounds=20):
     def sol(f, g):
         return blockchol.apply_inverse(lat, f, g)
 
+    # One host Newton direction (SciPy SuperLU through the callback, assembly included), the
+    # Newton stages' default: a unit measured here rather than the seconds a counted run
+    # timed, which a busy machine inflates.
+    k0 = hess_blocks(lat, prm)(x)
+    hsolve = jax.jit(lambda k, g: newton.sparse_solve(lat, k, g, 1e-10))
+
     f0 = fac(x)
-    jax.block_until_ready((vg(x), sol(f0, x)))
-    tv, tf, ts = [], [], []
+    jax.block_until_ready((vg(x), sol(f0, x), hsolve(k0, x)))
+    tv, tf, ts, th = [], [], [], []
     for _ in range(rounds):
         t = time.perf_counter()
         jax.block_until_ready(vg(x))
@@ -350,7 +358,10 @@ def factor_cost(n, case, rounds=20):
         t = time.perf_counter()
         jax.block_until_ready(sol(f0, x))
         ts.append(time.perf_counter() - t)
-    mv, mf, ms = map(np.median, (tv, tf, ts))
+        t = time.perf_counter()
+        jax.block_until_ready(hsolve(k0, x))
+        th.append(time.perf_counter() - t)
+    mv, mf, ms, mh = map(np.median, (tv, tf, ts, th))
 
     # One evaluation inside compiled code (no dispatch), as the solvers' loops run it.
     @jax.jit
@@ -393,21 +404,10 @@ def factor_cost(n, case, rounds=20):
             times.append((time.perf_counter() - t) / 100)
         return float(np.median(times))
 
-    # One host Newton direction (SciPy SuperLU through the callback, assembly included), the
-    # Newton stages' default: a unit measured here rather than the seconds a counted run
-    # timed, which a busy machine inflates.
-    k0 = hess_blocks(lat, prm)(x)
-    hsolve = jax.jit(lambda k, g: newton.sparse_solve(lat, k, g, 1e-10))
-    jax.block_until_ready(hsolve(k0, x))
-    th = []
-    for _ in range(rounds // 2):
-        t = time.perf_counter()
-        jax.block_until_ready(hsolve(k0, x))
-        th.append(time.perf_counter() - t)
-
     # A current-stiffness factorisation (element Hessians included) inside compiled code: a
     # dispatched one also allocates and returns its 3 MB of factors (32x32), which made it
-    # 2-3x dearer than inside the relaxations. Each round feeds the next, so none is hoisted.
+    # 1.6-1.7x dearer than inside the relaxations (session 21). Each round feeds the next, so
+    # none is hoisted.
     @jax.jit
     def chain_fac(x):
         step = lambda i, x: x + 1e-30 * fac(x).G[0, 0, 0]  # noqa: E731
@@ -442,7 +442,7 @@ def factor_cost(n, case, rounds=20):
         solve_in_loop_us=in_loop(chain_solve, f0, x) * 1e6,
         matvec_in_loop_us=in_loop(chain_matvec, x) * 1e6,
         factorize_in_loop_us=in_loop(chain_fac, x) * 1e6,
-        host_solve_us=float(np.median(th)) * 1e6,
+        host_solve_us=mh * 1e6,
         fft_factorize_in_loop_us=in_loop(chain_pfac, x) * 1e6,
         fft_solve_in_loop_us=in_loop(chain_psolve, pf0, x) * 1e6,
     )
