@@ -97,8 +97,8 @@ def counting():
     pfac, pinv = precond.factorize, precond.apply_inverse
     two = lbfgs.two_loop
 
-    def counted_factorize(lattice, D, L, ridge, *floor):
-        f = fac(lattice, D, L, ridge, *floor)
+    def counted_factorize(lattice, D, L, ridge):
+        f = fac(lattice, D, L, ridge)
         jax.debug.callback(_bump("factorisations"), f.G[0, 0, 0])
         return f
 

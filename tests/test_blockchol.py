@@ -61,29 +61,6 @@ def test_inverse_is_exact_on_a_periodic_lattice():
         assert np.max(np.abs(K @ y - g)) <= 1e-12 * np.max(np.abs(g)), (nx, ny)
 
 
-def test_free_ridge_floors_the_zero_stiffness_diagonal():
-    # Cells with zero element blocks (as those expanded past the band of g) leave vertices
-    # without stiffness; the floor raises exactly the diagonal entries below it, and the
-    # factorisation inverts that operator (the ridge then on top, as without the floor).
-    lat, prm, x = _state(6, 5)
-    k = np.array(jax.jit(hess_blocks(lat, prm))(x))
-    k[: lat.num_cells // 2] = 0.0
-    K = _assembled(lat, k)
-    dmax = np.max(np.diag(K))
-    floor = 1e-2
-    lifted = K + np.diag(np.maximum(floor * dmax - np.diag(K), 0.0))
-    ref = lifted + RIDGE * dmax * np.eye(K.shape[0])
-    assert np.sum(np.diag(K) < floor * dmax) > 0  # the test reaches the floor
-    assert np.max(np.diag(K) - np.diag(lifted)) == 0.0  # only raised
-    g = np.random.default_rng(1).normal(size=x.shape[0])
-    f = jax.jit(blockchol.factorize, static_argnums=(0, 3))(lat, jnp.asarray(k), RIDGE, floor)
-    y = np.asarray(blockchol.apply_inverse(lat, f, jnp.asarray(g)))
-    assert np.max(np.abs(ref @ y - g)) <= 1e-12 * np.max(np.abs(g))
-    # Without the floor the same vector gets a direction 1 / RIDGE larger at those dofs.
-    y0 = np.asarray(_solve(lat, jnp.asarray(k), jnp.asarray(g)))
-    assert np.max(np.abs(y0)) > 1e4 * np.max(np.abs(y))
-
-
 def test_sub_diagonal_blocks_lie_on_their_seven_diagonals():
     lat, prm, x = _state(5, 9)
     _, L = blockchol.assemble(lat, jax.jit(hess_blocks(lat, prm))(x))

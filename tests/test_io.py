@@ -316,7 +316,6 @@ def test_resume_changes_tunables_and_keep_and_refuses_bad_ones(case, tmp_path):
         ({"nope": 1}, "unknown relaxation tunable.*valid: auto_switch"),
         ({"solver": "newton"}, "unknown relaxation tunable.*run options"),
         ({"crawl_patience": 0}, "crawl_patience must be an integer >= 1"),
-        ({"free_ridge": 2.0}, r"free_ridge must lie in \[0.0, 1.0\]"),
     ]:
         with pytest.raises(ValueError, match=msg):
             runloop.resume_dir(path, tunables=bad)

@@ -162,9 +162,6 @@ def test_tunables_are_fields_of_the_compile_key():
             jc.RelaxOptions(crawl_patience=bad)
         with pytest.raises(ValueError, match="current_memory must be an integer >= 1"):
             jc.RelaxOptions(current_memory=bad)
-    for bad in (-0.1, 1.5, "0.1"):
-        with pytest.raises(ValueError, match=r"free_ridge must lie in \[0.0, 1.0\]"):
-            jc.RelaxOptions(free_ridge=bad)
     with pytest.raises(ValueError, match="solver must be one of"):
         jc.RelaxOptions("bfgs")
 
@@ -189,12 +186,6 @@ def test_auto_current_with_lowrank_rebuilds_reaches_the_same_minimum():
     rank-one terms, tests/test_blockchol.py) honours the contract and ends where the default
     does: the same wet-cell margins, far below the 1e-6 between flips."""
     _ends_where_auto_current_does(crawl_lowrank=24)
-
-
-def test_auto_current_with_a_free_ridge_reaches_the_same_minimum():
-    """auto-current with free_ridge (its preconditioner floors the zero-stiffness diagonal,
-    tests/test_blockchol.py) honours the contract and ends where the default does."""
-    _ends_where_auto_current_does(free_ridge=0.1)
 
 
 def test_auto_current_memory_reaches_its_stages_and_the_same_minimum(monkeypatch):

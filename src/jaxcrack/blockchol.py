@@ -117,23 +117,17 @@ def assemble(lattice: TriangularLattice, k_elem):
     return D, L
 
 
-def factorize(lattice: TriangularLattice, k_elem, ridge, floor: float = 0.0) -> BlockCholesky:
-    """Factor ``K + ridge * max_diag * I`` (``K`` assembled from ``k_elem (M, 6, 6)``, PSD),
-    with the diagonal entries of ``K`` below ``floor * max_diag`` first raised to it."""
-    return factorize_blocks(lattice, *assemble(lattice, k_elem), ridge, floor)
+def factorize(lattice: TriangularLattice, k_elem, ridge) -> BlockCholesky:
+    """Factor ``K + ridge * max_diag * I`` (``K`` assembled from ``k_elem (M, 6, 6)``, PSD)."""
+    return factorize_blocks(lattice, *assemble(lattice, k_elem), ridge)
 
 
-def factorize_blocks(lattice: TriangularLattice, D, L, ridge, floor: float = 0.0) -> BlockCholesky:
-    """:func:`factorize` from the assembled blocks ``(D, L)`` of :func:`assemble`. ``floor``
-    (static): raising a diagonal entry keeps ``K`` PSD, and ``0`` traces exactly the program
-    without it."""
+def factorize_blocks(lattice: TriangularLattice, D, L, ridge) -> BlockCholesky:
+    """:func:`factorize` from the assembled blocks ``(D, L)`` of :func:`assemble`."""
     w = D.shape[-1]
     eye = jnp.eye(w, dtype=D.dtype)
-    diag = jnp.diagonal(D, axis1=-2, axis2=-1)
-    dmax = jnp.maximum(jnp.max(diag), 1e-300)
-    if floor:
-        D = D + jnp.maximum(floor * dmax - diag, 0.0)[..., None] * eye
-    D = D + (ridge * dmax) * eye
+    dmax = jnp.max(jnp.diagonal(D, axis1=-2, axis2=-1))
+    D = D + (ridge * jnp.maximum(dmax, 1e-300)) * eye
     cols = _coupling_columns(lattice)
     # The sub-diagonal blocks by their diagonals, Ld[i, j, p] = L[i][p, cols[j, p]]: the Schur
     # update is then gathers and sums, not two dense (w, w) products (80x80: 181 -> 108 ms).

@@ -136,13 +136,6 @@ class RelaxOptions:
     every other L-BFGS keep :data:`jaxcrack.lbfgs.MEMORY`, 10). 50 (10 before session 16)
     made whole 32x32 runs 1.04-1.10x faster and 51 late 80x80 flips 1.22x, with the same
     flip candidates (docs/benchmarks.md, "L-BFGS memory of the current-stiffness stages").
-    free_ridge: ``"auto-current"``'s preconditioner raises every diagonal entry of the current
-    stiffness below ``free_ridge`` times its largest one to that value before the ridge is
-    added (``0.0``: only the ridge, as before). A vertex whose cells are all past the band of
-    g has no stiffness, so the ridge alone makes its direction ``1 / stiffness_ridge`` times a
-    normal one, and the line search then cuts every step of a relaxation in which one of its
-    cells re-enters the band (docs/benchmarks.md, "Refreshing the current stiffness when
-    L-BFGS crawls"); the floor keeps its step that of a stiff vertex. In ``[0, 1]``.
     """
 
     solver: str = "auto"
@@ -157,7 +150,6 @@ class RelaxOptions:
     crawl_lowrank: int = 0
     crawl_patience: int = 10
     current_memory: int = 50
-    free_ridge: float = 0.0
 
     def __post_init__(self):
         if self.linear_solver not in LINEAR_SOLVERS:
@@ -189,14 +181,6 @@ class RelaxOptions:
         object.__setattr__(self, "armijo_ftol", float(self.armijo_ftol))
         check_positive("stiffness_ridge", self.stiffness_ridge)
         object.__setattr__(self, "stiffness_ridge", float(self.stiffness_ridge))
-        fr = self.free_ridge
-        if not (
-            isinstance(fr, (int, float, np.integer, np.floating))
-            and not isinstance(fr, (bool, np.bool_))
-            and 0.0 <= fr <= 1.0
-        ):
-            raise ValueError(f"free_ridge must lie in [0.0, 1.0] (a float), got {fr!r}")
-        object.__setattr__(self, "free_ridge", float(self.free_ridge))
 
     @property
     def iteration_cap(self) -> int:

@@ -135,7 +135,7 @@ def current_preconditioner(pb: Problem, x, opts: RelaxOptions):
     each projected onto its PSD part, plus ``opts.stiffness_ridge`` (:mod:`jaxcrack.blockchol`:
     exact, block-tridiagonal Cholesky, pure JAX)."""
     k = hess_blocks(pb.lattice, pb.params)(x)
-    factor = blockchol.factorize(pb.lattice, k, opts.stiffness_ridge, opts.free_ridge)
+    factor = blockchol.factorize(pb.lattice, k, opts.stiffness_ridge)
     return lambda q: blockchol.apply_inverse(pb.lattice, factor, q)
 
 
@@ -202,7 +202,7 @@ def _current_descent(
     lat = pb.lattice
     if lowrank:
         k0 = hess_blocks(lat, pb.params)(x0)
-        f = blockchol.factorize(lat, k0, opts.stiffness_ridge, opts.free_ridge)
+        f = blockchol.factorize(lat, k0, opts.stiffness_ridge)
         corr = blockchol.corrected(f, x0.shape[0], lowrank)
         state0 = (corr, k0, _band_region(pb, x0), jnp.zeros(lat.cells.shape[0], bool))
     else:
@@ -294,7 +294,7 @@ def _refresh_lowrank(pb, x, opts, state):
         return c2, k0, r0, done | changed
 
     def refactor(_):
-        f = blockchol.factorize(lat, k, opts.stiffness_ridge, opts.free_ridge)
+        f = blockchol.factorize(lat, k, opts.stiffness_ridge)
         return blockchol.corrected(f, n, R), k, r, jnp.zeros_like(done)
 
     return lax.cond(fits, add, refactor, None)
