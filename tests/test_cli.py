@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import jaxcrack as jc
@@ -217,6 +218,33 @@ def test_resume_finished_and_with_different_parameters(config_run, tmp_path_fact
     assert cli.main(["run", "--nx", "6", "--ny", "6", "--G", "0", "--out", str(out), "-q"]) == 2
     err = capsys.readouterr().err
     assert "different parameters" in err and "G: 1000.0 in the run directory, 0.0 given" in err
+
+
+def test_resume_with_a_later_stop_goes_on(config_run, tmp_path, capsys):
+    out, _, _ = config_run
+    run = tmp_path / "run"
+    shutil.copytree(out, run)
+    before = jc.load_run(run)
+    for args, msg in [
+        (["--stop", "bogus=1"], "NAME one of stop_depth, stop_dry_fraction, max_events"),
+        (["--stop", "max_events"], "NAME=VALUE"),
+        (["--stop", "max_events=abc"], "max_events needs an integer or 'none'"),
+        (["--stop", "max_events=5"], "max_events must exceed the 5 events already run"),
+        (["--stop", "stop_depth=2"], r"stop_depth must lie in (0.0, 1.0]"),
+    ]:
+        assert cli.main(["resume", str(run), "-q", *args]) == 2
+        assert msg in capsys.readouterr().err
+    assert jc.load_run(run).n_events == 5  # refused before anything was written
+    assert cli.main(["resume", str(run), "-q", "--stop", "max-events=7"]) == 0
+    res = jc.load_run(run)
+    assert res.n_events == 7 and res.stop_reason == "max_events"
+    assert np.array_equal(res.events.cell[:5], before.events.cell)
+    m = rundir.read_manifest(run)
+    assert m["options"]["max_events"] == 5 and m["stops"] == {"max_events": 7}
+    capsys.readouterr()
+    assert cli.main(["info", str(run)]) == 0
+    text = capsys.readouterr().out
+    assert "max_events = 7" in text and "stops moved    max_events = 7" in text
 
 
 # ------------------------------------------------------------------------- signals

@@ -349,3 +349,97 @@ def test_parse_tunable():
         "crawl_patience": 3,
     }
     assert parse_tunables(None) == {}
+
+
+def test_resume_with_later_stops_continues_a_finished_run_as_one_run(case, tmp_path):
+    # Run to 4 events, then move the stop to 8: the same run as one started with 8 (the
+    # module's reference), to the bit; the fingerprint is kept and run.json records the move.
+    lat, prm, gamma, ref = case
+    path = tmp_path / "run"
+    first = runloop.simulate_to_dir(
+        path, lat, gamma, prm, gamma_source={"seed": 4}, max_events=4, snapshot_every=3,
+        checkpoint_every=2,
+    )  # fmt: skip
+    assert first.status == "finished" and first.result.n_events == 4
+    before = json.loads((path / "run.json").read_text())
+    for bad, msg in [
+        ({"solver": "newton"}, r"unknown stop condition.*\['solver'\].*max_events"),
+        ({"max_events": 0}, "max_events must be an integer >= 1"),
+        ({"max_events": 4}, "max_events must exceed the 4 events already run"),
+        ({"stop_dry_fraction": 1.5}, r"stop_dry_fraction must lie in \(0.0, 1.0\]"),
+        ([("max_events", 8)], "stops must be a dict"),
+    ]:
+        with pytest.raises(ValueError, match=msg):
+            runloop.resume_dir(path, stops=bad)
+    assert json.loads((path / "run.json").read_text()) == before  # refused before writing
+    msgs = []
+    res = runloop.resume_dir(
+        path, stops={"max_events": 8}, callbacks=runloop.Callbacks(on_message=msgs.append)
+    )
+    assert res.status == "finished" and res.resumed_from == 4
+    assert any("stop conditions changed: max_events = 8" in m for m in msgs)
+    assert_same_result(res.result, ref)
+    assert_same_result(jc.load_run(path), ref)
+    m = json.loads((path / "run.json").read_text())
+    assert m["fingerprint"] == before["fingerprint"] and m["options"] == before["options"]
+    assert m["stops"] == {"max_events": 8}
+    assert [s.get("stops") for s in m["sessions"]] == [None, {"max_events": 8}]
+    assert rundir.verify_run(path, m) == []
+    # The run now expects its current stop; the one it was started with is a different one.
+    with pytest.raises(rundir.RunDirError, match="max_events"):
+        runloop.resume_dir(path, expect={"max_events": 4})
+    again = runloop.resume_dir(path, expect={"max_events": 8})
+    assert again.status == "finished" and again.result.n_events == 8
+
+
+def test_resume_with_a_later_p_max_goes_on_from_the_last_stable_pressure(case, tmp_path):
+    # Stopped by p_max between two events, then moved past the reference's last event: the
+    # events of the run started with the later p_max (the search goes on from the last
+    # stable pressure, the state it had reached there).
+    lat, prm, gamma, ref = case
+    p = np.asarray(ref.events.p)
+    k = int(np.flatnonzero(np.diff(p) > 0)[0])  # events 0..k, then a higher pressure
+    p_cut = 0.5 * (p[k] + p[k + 1])
+    path = tmp_path / "run"
+    first = runloop.simulate_to_dir(
+        path, lat, gamma, prm, gamma_source={"seed": 4}, max_events=8, snapshot_every=3,
+        p_max=p_cut,
+    )  # fmt: skip
+    assert first.result.stop_reason == "p_max" and first.result.n_events == k + 1
+    full = jc.simulate(lat, gamma, prm, progress=False, **OPTS, p_max=float(p[-1]) + 1e-9)
+    res = runloop.resume_dir(path, stops={"p_max": float(p[-1]) + 1e-9})
+    assert res.status == "finished"
+    a, b = res.result, full
+    assert a.n_events == b.n_events == ref.n_events
+    # The pressure steps before the stop were taken in the first session and belong to no
+    # event: the next event counts those of the new session only. Every other column, the
+    # observables and the final state are the run's to the bit.
+    per_step = ("p_steps", "p_step_grad_evals", "p_steps_converged")
+    for name in a.events._fields:
+        x, y = getattr(a.events, name), getattr(b.events, name)
+        if name in per_step:
+            assert np.array_equal(np.delete(x, k + 1), np.delete(y, k + 1)), name
+        else:
+            assert np.array_equal(x, y), name
+    assert 0 < a.events.p_steps[k + 1] < b.events.p_steps[k + 1]
+    for name in a.observables._fields:
+        assert np.array_equal(getattr(a.observables, name), getattr(b.observables, name)), name
+    assert np.array_equal(a.u, b.u) and np.array_equal(a.phi, b.phi) and a.p == b.p
+
+
+@pytest.mark.parametrize("name", ["stop_dry_fraction", "stop_depth"])
+def test_resume_dropping_a_stop_of_the_dry_region_gives_the_run_without_it(case, tmp_path, name):
+    # Stopped by the dry fraction (or the depth) that event 3 reaches, then the condition is
+    # dropped: the module's reference run (8 events) to the bit.
+    lat, prm, gamma, ref = case
+    obs = "dry_fraction" if name == "stop_dry_fraction" else "X_max"
+    values = np.asarray(getattr(ref.observables, obs))
+    k = int(np.flatnonzero(values[1:] > values[:-1])[0]) + 1  # the first event that raises it
+    path = tmp_path / "run"
+    first = runloop.simulate_to_dir(
+        path, lat, gamma, prm, gamma_source={"seed": 4}, **OPTS, **{name: float(values[k])}
+    )
+    assert first.result.stop_reason == name and first.result.n_events == k + 1
+    res = runloop.resume_dir(path, stops={name: None})
+    assert_same_result(res.result, ref)
+    assert json.loads((path / "run.json").read_text())["stops"] == {name: None}

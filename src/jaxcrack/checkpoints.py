@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from .files import CheckpointError, atomic_write, npz_bytes, read_npz
-from .schema import COLUMNS, CSV_COLUMNS, checkpoint_key, csv_row
+from .options import STOP_OPTION_NAMES
+from .schema import COLUMNS, CSV_COLUMNS, STOP_CODES, STOP_REASONS, checkpoint_key, csv_row
 
 __all__ = [
     "FORMAT_VERSION",
@@ -32,6 +33,7 @@ __all__ = [
     "read_checkpoint",
     "checkpoint_arrays",
     "resume_point_from",
+    "reopened",
     "snapshot_file",
     "write_snapshot",
     "read_snapshot",
@@ -152,6 +154,18 @@ def resume_point_from(arrays, snapshots):
         onset_index=int(arrays["onset_index"]),
         stop_override=str(arrays["stop_override"]) or None,
     )
+
+
+def reopened(point):
+    """``point`` (a :class:`~jaxcrack.results.ResumePoint`) running again where it stopped on a
+    stop condition (:data:`~jaxcrack.options.STOP_OPTION_NAMES`): the state after the stopping
+    event (a flip, relaxed; for ``p_max`` the last stable state and its pressure) is the one
+    from which a run with a later stop goes on, and the stop is judged again after the next
+    event. Any other reason (all dry, a non-finite state) stands."""
+    st = point.state
+    if STOP_REASONS[int(st.reason)] not in STOP_OPTION_NAMES:
+        return point
+    return point._replace(state=st._replace(done=False, reason=STOP_CODES["running"]))
 
 
 def snapshot_file(path: Path, event: int) -> Path:

@@ -39,7 +39,7 @@ from .config import (
     model_inputs,
     sim_options,
 )
-from .options import RunOptions, parse_tunables, with_tunables
+from .options import RunOptions, current_options, parse_tunables, with_tunables
 
 __all__ = ["main", "build_parser"]
 
@@ -172,6 +172,32 @@ def _tunables(args) -> dict:
         raise UsageError(f"--tunable: {exc}") from None
 
 
+def _stops(args) -> dict:
+    """``--stop NAME=VALUE`` options as ``{name: value}`` (``UsageError`` on a bad one; the
+    values' ranges are checked by :func:`jaxcrack.runloop.resume_dir`)."""
+    from .options import STOP_OPTION_NAMES
+
+    out = {}
+    for text in getattr(args, "stop", None) or []:
+        name, eq, raw = text.partition("=")
+        name = name.strip().replace("-", "_")
+        if not eq or name not in STOP_OPTION_NAMES:
+            raise UsageError(
+                f"--stop: a stop condition is written NAME=VALUE with NAME one of "
+                f"{', '.join(STOP_OPTION_NAMES)}; got {text!r}"
+            )
+        raw = raw.strip()
+        if raw.lower() == "none":
+            out[name] = None
+            continue
+        try:
+            out[name] = int(raw) if name == "max_events" else float(raw)
+        except ValueError:
+            kind = "an integer" if name == "max_events" else "a number"
+            raise UsageError(f"--stop: {name} needs {kind} or 'none', got {raw!r}") from None
+    return out
+
+
 def cmd_resume(args) -> int:
     keys = [k for k in RUN_KEYS if k not in CADENCE_KEYS and k != "out"]
     conf = load_config(args.config) if args.config else {}
@@ -190,6 +216,7 @@ def cmd_resume(args) -> int:
     keep = getattr(args, "keep_checkpoints", None)
     check_cadence(args.checkpoint_every, args.checkpoint_seconds, 2 if keep is None else keep)
     tunables = _tunables(args)
+    stops = _stops(args)
 
     path = Path(args.dir)
     m = read_manifest(path)
@@ -208,13 +235,13 @@ def cmd_resume(args) -> int:
                 )
     check_expected(path, m, expect)
     with_tunables(RunOptions.from_dict(m["options"]), tunables)  # a bad value: exit 2 now
-    if m.get("status") == "finished":
+    if m.get("status") == "finished" and not stops:
         print(f"jaxcrack resume: {path} is already finished ({m.get('n_events')} events)")
         return 0
     rep = Reporter(
         quiet=args.quiet,
         progress=args.progress,
-        total=m["options"].get("max_events"),
+        total={**current_options(m), **stops}.get("max_events"),
         initial=int(m.get("n_events") or 0),
         dgamma=float(m["params"]["dgamma"]),
     )
@@ -230,6 +257,7 @@ def cmd_resume(args) -> int:
                 checkpoint_seconds=args.checkpoint_seconds,
                 keep_checkpoints=keep,
                 tunables=tunables,
+                stops=stops or None,
                 should_stop=flag,
                 callbacks=run_callbacks(rep),
             )

@@ -148,7 +148,8 @@ def info_lines(s: dict, tunables: dict) -> list[str]:
     :func:`jaxcrack.rundir.run_summary` and the last session's ``tunables``."""
     m = s["manifest"]
     p = m["params"]
-    o = m["options"]
+    # The current options (options.current_options; this module imports no NumPy).
+    o = {**m["options"], **m.get("stops", {})}
     v = m["versions"]
     lat = m["lattice"]
     lines = [
@@ -164,6 +165,17 @@ def info_lines(s: dict, tunables: dict) -> list[str]:
         f"gamma          {json.dumps(m['gamma'].get('source'))}, sha256 "
         f"{m['gamma']['sha256'][:16]}...",
         "options        " + ", ".join(f"{k} = {o[k]}" for k in o if o[k] is not None),
+        *(
+            [
+                "stops moved    "
+                + ", ".join(f"{k} = {v}" for k, v in m["stops"].items())
+                + " (set on resume; the run was started with "
+                + ", ".join(f"{k} = {m['options'].get(k)}" for k in m["stops"])
+                + ")"
+            ]
+            if m.get("stops")
+            else []
+        ),
         f"versions       jaxcrack {v.get('jaxcrack')}, jax {v.get('jax')}, jaxlib "
         f"{v.get('jaxlib')}, numpy {v.get('numpy')}, x64 {v.get('x64')}, backend "
         f"{v.get('backend')}",

@@ -178,6 +178,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="keep the newest N (>= 2) checkpoints from now on",
     )
     add_tunable_option(s, "Default: those of the run's last session; given ones change them.")
+    from .options import STOP_OPTION_NAMES
+
+    s.add_argument(
+        "--stop",
+        action="append",
+        default=None,
+        metavar="NAME=VALUE",
+        help=(
+            "move a stop condition (repeatable; VALUE 'none' drops it); NAME one of "
+            f"{', '.join(STOP_OPTION_NAMES)}. A finished run goes on from its last event; the "
+            "events before the old stop are those of a run started with the new one, so the "
+            "fingerprint is kept and run.json records the change"
+        ),
+    )
     add_output_options(s)
 
     p = sub.add_parser(

@@ -40,6 +40,9 @@ __all__ = [
     "parse_tunable",
     "parse_tunables",
     "RUN_OPTION_NAMES",
+    "STOP_OPTION_NAMES",
+    "current_options",
+    "stop_changes",
     "ON_NONCONVERGENCE",
     "STARTS",
 ]
@@ -269,6 +272,41 @@ class RunOptions:
 
 
 RUN_OPTION_NAMES = tuple(f.name for f in dataclasses.fields(RunOptions))
+# The run options that only say where a run stops: the events before the stop do not depend
+# on them, so a run directory may be continued with other values (resume_dir(stops=...)).
+STOP_OPTION_NAMES = ("stop_depth", "stop_dry_fraction", "max_events", "p_max")
+
+
+def current_options(manifest: dict) -> dict:
+    """A run directory's run options as they stand: those it was started with (its
+    ``options``, which the fingerprint covers) with the stop conditions that a later session
+    set (its ``stops``, :data:`STOP_OPTION_NAMES`) in their place."""
+    return {**manifest["options"], **manifest.get("stops", {})}
+
+
+def stop_changes(now: dict, stops, n_done: int) -> dict:
+    """The stop conditions of ``stops`` (``{name: value}``, names from
+    :data:`STOP_OPTION_NAMES`) that differ from the run options ``now`` of a run that has
+    made ``n_done`` events, validated as a run's options are (``ValueError`` naming the option
+    and its valid range; a ``max_events`` at or below ``n_done`` too)."""
+    if stops is None:
+        return {}
+    if not isinstance(stops, dict):
+        raise ValueError(f"stops must be a dict {{name: value}}, got {type(stops).__name__}")
+    bad = sorted(set(stops) - set(STOP_OPTION_NAMES))
+    if bad:
+        raise ValueError(
+            f"unknown stop condition(s) {bad}; valid: {', '.join(STOP_OPTION_NAMES)} (the "
+            "other run options define the run and cannot change on resume)"
+        )
+    new = RunOptions.from_dict({**now, **stops}).to_dict()
+    if stops.get("max_events") is not None and new["max_events"] <= n_done:
+        raise ValueError(
+            f"max_events must exceed the {n_done} events already run, got {stops['max_events']!r}"
+        )
+    return {k: new.get(k) for k in stops if new.get(k) != now.get(k)}
+
+
 # Run options added after run directories and sweeps existed: at these defaults they are left
 # out of manifests, fingerprints and sweep point hashes, which so stay what they were.
 OMITTED_AT_DEFAULT = {"p_search": "step"}

@@ -64,7 +64,13 @@ from .files import (
     sha256_bytes,
     utc_now,
 )
-from .options import DEFAULT_GTOL, OMITTED_AT_DEFAULT, RUN_OPTION_NAMES, restored_options
+from .options import (
+    DEFAULT_GTOL,
+    OMITTED_AT_DEFAULT,
+    RUN_OPTION_NAMES,
+    current_options,
+    restored_options,
+)
 from .schema import COLUMNS, STOP_REASONS, checkpoint_key
 
 __all__ = [
@@ -227,6 +233,7 @@ _FIELDS = (
     ("gamma.sha256", True, lambda x: isinstance(x, str), "a string"),
     ("gamma.source", False, _opt(lambda x: isinstance(x, dict)), "an object or null"),
     ("options", True, lambda x: isinstance(x, dict), "an object"),
+    ("stops", False, lambda x: isinstance(x, dict), "an object"),
     ("checkpointing", False, lambda x: isinstance(x, dict), "an object"),
     ("checkpointing.every_events", False, _opt(_is_int), "an integer or null"),
     ("checkpointing.every_seconds", False, _opt(_is_num), "a number or null"),
@@ -331,7 +338,11 @@ def check_expected(path, manifest: dict, expect: dict | None) -> None:
     if not expect:
         return
     given = {k: v for k, v in expect.items() if v is not None}
-    have = {**manifest["lattice"], **manifest["params"], **restored_options(manifest["options"])}
+    have = {
+        **manifest["lattice"],
+        **manifest["params"],
+        **restored_options(current_options(manifest)),
+    }
     unknown = sorted(set(given) - set(have))
     if unknown:
         raise RunDirError(f"unknown run settings {unknown}")

@@ -36,6 +36,7 @@ from .checkpoints import (
     list_snapshots,
     load_snapshots,
     read_checkpoint,
+    reopened,
     resume_point_from,
     write_snapshot,
 )
@@ -54,7 +55,9 @@ from .options import (
     DEFAULT_GTOL,
     RelaxOptions,
     RunOptions,
+    current_options,
     relax_options_of,
+    stop_changes,
     tunables_of,
     with_tunables,
 )
@@ -340,6 +343,7 @@ def resume_dir(
     checkpoint_seconds=None,
     keep_checkpoints=None,
     tunables: dict | None = None,
+    stops: dict | None = None,
     should_stop: Callable[[], bool] | None = None,
     callbacks: Callbacks | None = None,
 ) -> RunOutcome:
@@ -356,7 +360,14 @@ def resume_dir(
     :data:`~jaxcrack.options.RELAX_TUNABLES`) changes some of them from now on, and the new
     session records them. They change how fast each relaxation converges, not gtol, so a run
     continued with other tunables is the same run to within the margin analysis of
-    docs/convergence.md (a near-tie may still part). Returns a :class:`RunOutcome`.
+    docs/convergence.md (a near-tie may still part). ``stops`` (``{name: value}``, names from
+    :data:`~jaxcrack.options.STOP_OPTION_NAMES`; ``None`` drops a condition) moves where the run
+    stops, also for a finished run, which then goes on from its last event: the events before
+    the old stop are those of a run started with the new one, so the fingerprint (of the run as
+    it was started) is kept and ``run.json`` records them as ``stops`` and in the session
+    (after a ``p_max`` stop, the next event's ``p_steps`` counts only the pressure steps of the
+    new session). A ``max_events`` at or below the events already run is refused. Returns a
+    :class:`RunOutcome`.
     """
 
     path = Path(path)
@@ -395,7 +406,10 @@ def resume_dir(
         check_cadence(new["every_events"], new["every_seconds"], new["keep"])
         cad.update(changes)
         manifest["checkpointing"] = cad
-    run_opts = RunOptions.from_dict(options)
+    changed = stop_changes(current_options(manifest), stops, int(manifest.get("n_events") or 0))
+    if changed:
+        manifest["stops"] = {**manifest.get("stops", {}), **changed}
+    run_opts = RunOptions.from_dict(current_options(manifest))
     if tunables is not None and not isinstance(tunables, dict):
         raise ValueError(f"tunables must be a dict {{name: value}}, got {type(tunables).__name__}")
     ropts = with_tunables(run_opts, {**recorded_tunables(manifest), **(tunables or {})})
@@ -403,11 +417,13 @@ def resume_dir(
     lock = DirLock(path)
     with lock:
         return _resume_locked(
-            path, manifest, lattice, params, gamma, run_opts, ropts, should_stop, cb
+            path, manifest, lattice, params, gamma, run_opts, ropts, should_stop, cb, changed
         )
 
 
-def _resume_locked(path, manifest, lattice, params, gamma, options, ropts, should_stop, cb):
+def _resume_locked(
+    path, manifest, lattice, params, gamma, options, ropts, should_stop, cb, stops_changed=None
+):
     from .invasion import Runner
     from .results import versions as run_versions
 
@@ -434,6 +450,8 @@ def _resume_locked(path, manifest, lattice, params, gamma, options, ropts, shoul
         snaps_keep = [int(k) for k in arrays["snapshot_events"]]
         snapshots = load_snapshots(path, manifest, snaps_keep, cb.on_message)
         point = resume_point_from(arrays, snapshots)
+        if stops_changed:
+            point = reopened(point)
         runner = Runner(lattice, gamma, params, options=options, relax_options=ropts, resume=point)
         cb.call("on_message", f"resuming from {CKPT_DIR}/{f.name} (after event {n0})")
         if runner.onset_index != manifest.get("onset_index", runner.onset_index):
@@ -459,6 +477,13 @@ def _resume_locked(path, manifest, lattice, params, gamma, options, ropts, shoul
         manifest["latest_checkpoint"] = None
     versions = run_versions()
     manifest["sessions"].append(session_entry(n0, versions, ropts))
+    if stops_changed:
+        manifest["sessions"][-1]["stops"] = dict(stops_changed)
+        cb.call(
+            "on_message",
+            "stop conditions changed: "
+            + ", ".join(f"{k} = {v!r}" for k, v in stops_changed.items()),
+        )
     if versions.get("jax") != manifest["versions"].get("jax") or versions.get(
         "backend"
     ) != manifest["versions"].get("backend"):
