@@ -39,7 +39,7 @@ from .config import (
     model_inputs,
     sim_options,
 )
-from .options import RunOptions, current_options, parse_tunables, with_tunables
+from .options import RunOptions, current_options, parse_stop, parse_tunables, with_tunables
 
 __all__ = ["main", "build_parser"]
 
@@ -175,27 +175,10 @@ def _tunables(args) -> dict:
 def _stops(args) -> dict:
     """``--stop NAME=VALUE`` options as ``{name: value}`` (``UsageError`` on a bad one; the
     values' ranges are checked by :func:`jaxcrack.runloop.resume_dir`)."""
-    from .options import STOP_OPTION_NAMES
-
-    out = {}
-    for text in getattr(args, "stop", None) or []:
-        name, eq, raw = text.partition("=")
-        name = name.strip().replace("-", "_")
-        if not eq or name not in STOP_OPTION_NAMES:
-            raise UsageError(
-                f"--stop: a stop condition is written NAME=VALUE with NAME one of "
-                f"{', '.join(STOP_OPTION_NAMES)}; got {text!r}"
-            )
-        raw = raw.strip()
-        if raw.lower() == "none":
-            out[name] = None
-            continue
-        try:
-            out[name] = int(raw) if name == "max_events" else float(raw)
-        except ValueError:
-            kind = "an integer" if name == "max_events" else "a number"
-            raise UsageError(f"--stop: {name} needs {kind} or 'none', got {raw!r}") from None
-    return out
+    try:
+        return dict(parse_stop(t) for t in getattr(args, "stop", None) or [])
+    except ValueError as exc:
+        raise UsageError(f"--stop: {exc}") from None
 
 
 def cmd_resume(args) -> int:

@@ -39,6 +39,7 @@ __all__ = [
     "with_tunables",
     "parse_tunable",
     "parse_tunables",
+    "parse_stop",
     "RUN_OPTION_NAMES",
     "STOP_OPTION_NAMES",
     "current_options",
@@ -383,18 +384,37 @@ def with_tunables(opts: RunOptions, tunables: dict | None) -> RelaxOptions:
     return opts.relax.replace(**{k: _plain(v) for k, v in tunables.items()})
 
 
+def _assignment(text: str, names, what: str) -> tuple[str, str]:
+    """``"name=value"`` (command line; ``-`` in the name read as ``_``) as ``(name, raw
+    value)``, the name one of ``names``; ``ValueError`` names them."""
+    name, eq, raw = text.partition("=")
+    name = name.strip().replace("-", "_")
+    if not eq or name not in names:
+        raise ValueError(
+            f"a {what} is written NAME=VALUE with NAME one of {', '.join(names)}; got {text!r}"
+        )
+    return name, raw.strip()
+
+
+def parse_stop(text: str) -> tuple[str, object]:
+    """``"name=value"`` (``jaxcrack resume --stop``) as ``(name, value)`` for a name of
+    :data:`STOP_OPTION_NAMES`: an integer for ``max_events``, a float otherwise, ``None`` for
+    ``none``; the range is checked where the stops are applied (:func:`stop_changes`)."""
+    name, raw = _assignment(text, STOP_OPTION_NAMES, "stop condition")
+    if raw.lower() == "none":
+        return name, None
+    try:
+        return name, int(raw) if name == "max_events" else float(raw)
+    except ValueError:
+        kind = "an integer" if name == "max_events" else "a number"
+        raise ValueError(f"{name} needs {kind} or 'none', got {raw!r}") from None
+
+
 def parse_tunable(text: str) -> tuple[str, object]:
     """``"name=value"`` (command line) as ``(name, value)``: an integer, a float, or
     ``true`` / ``false``, by the type of the field's default. ``ValueError`` names the problem."""
-    name, eq, raw = text.partition("=")
-    name = name.strip().replace("-", "_")
-    if not eq or name not in RELAX_TUNABLES:
-        raise ValueError(
-            f"a tunable is written NAME=VALUE with NAME one of {', '.join(RELAX_TUNABLES)}; "
-            f"got {text!r}"
-        )
+    name, raw = _assignment(text, RELAX_TUNABLES, "tunable")
     default = getattr(RelaxOptions(), name)
-    raw = raw.strip()
     try:
         if isinstance(default, bool):
             if raw.lower() not in ("true", "false"):
