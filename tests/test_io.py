@@ -443,3 +443,22 @@ def test_resume_dropping_a_stop_of_the_dry_region_gives_the_run_without_it(case,
     res = runloop.resume_dir(path, stops={name: None})
     assert_same_result(res.result, ref)
     assert json.loads((path / "run.json").read_text())["stops"] == {name: None}
+
+
+def test_resume_with_stops_that_leave_a_met_condition_keeps_the_run_as_it_is(case, tmp_path):
+    # Finished by max_events: moving another condition changes nothing (no extra event), and
+    # a moved condition that the state already meets is refused (the run would have ended
+    # earlier), before anything is written.
+    lat, prm, gamma, ref = case
+    path = tmp_path / "run"
+    runloop.simulate_to_dir(
+        path, lat, gamma, prm, gamma_source={"seed": 4}, max_events=4, snapshot_every=3
+    )
+    res = runloop.resume_dir(path, stops={"stop_depth": 0.99})
+    assert res.result.n_events == 4 and res.result.stop_reason == "max_events"
+    assert_same_result(res.result, jc.load_run(path))
+    before = (path / "run.json").read_text()
+    reached = float(ref.observables.dry_fraction[3])
+    with pytest.raises(ValueError, match="stop_dry_fraction = .* is already met after event 4"):
+        runloop.resume_dir(path, stops={"stop_dry_fraction": reached})
+    assert (path / "run.json").read_text() == before

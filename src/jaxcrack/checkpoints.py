@@ -156,14 +156,38 @@ def resume_point_from(arrays, snapshots):
     )
 
 
-def reopened(point):
-    """``point`` (a :class:`~jaxcrack.results.ResumePoint`) running again where it stopped on a
-    stop condition (:data:`~jaxcrack.options.STOP_OPTION_NAMES`): the state after the stopping
-    event (a flip, relaxed; for ``p_max`` the last stable state and its pressure) is the one
-    from which a run with a later stop goes on, and the stop is judged again after the next
-    event. Any other reason (all dry, a non-finite state) stands."""
+def reopened(point, options, p_max_index: int, changed=()):
+    """``point`` (a :class:`~jaxcrack.results.ResumePoint`) running again if it stopped on a
+    stop condition (:data:`~jaxcrack.options.STOP_OPTION_NAMES`) that the run options
+    ``options`` (a :class:`~jaxcrack.options.RunOptions`; ``p_max_index`` its grid index of
+    ``p_max``) no longer meet at its state: the state after the stopping event (a flip,
+    relaxed; for ``p_max`` the last stable state and its pressure) is the one from which a run
+    with those stops goes on. A condition met there, as the step judges it
+    (:func:`jaxcrack.step.finish_event`), keeps the run stopped; one of ``changed`` (the names
+    just moved) met there is a ``ValueError``, since the run started with it would have ended
+    earlier. Any other reason (all dry, a non-finite state) stands."""
     st = point.state
-    if STOP_REASONS[int(st.reason)] not in STOP_OPTION_NAMES:
+    reason = STOP_REASONS[int(st.reason)]
+    if reason not in STOP_OPTION_NAMES:
+        return point
+    n = int(st.n_events)
+    last = {k: float(point.columns[k][-1]) for k in ("dry_fraction", "X_max")} if n else {}
+    met = {
+        "max_events": options.max_events is not None and n >= options.max_events,
+        "stop_dry_fraction": options.stop_dry_fraction is not None
+        and last.get("dry_fraction", 0.0) >= options.stop_dry_fraction,
+        "stop_depth": options.stop_depth is not None
+        and last.get("X_max", 0.0) >= options.stop_depth,
+        "p_max": reason == "p_max" and int(st.p_index) >= p_max_index,
+    }
+    early = [k for k in changed if met.get(k)]
+    if early:
+        raise ValueError(
+            f"{early[0]} = {getattr(options, early[0])!r} is already met after event {n} "
+            f"(dry fraction {last.get('dry_fraction', 0.0):.6g}, X_max "
+            f"{last.get('X_max', 0.0):.6g}): a run cannot be shortened"
+        )
+    if any(met.values()):
         return point
     return point._replace(state=st._replace(done=False, reason=STOP_CODES["running"]))
 

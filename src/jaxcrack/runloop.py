@@ -450,9 +450,12 @@ def _resume_locked(
         snaps_keep = [int(k) for k in arrays["snapshot_events"]]
         snapshots = load_snapshots(path, manifest, snaps_keep, cb.on_message)
         point = resume_point_from(arrays, snapshots)
-        if stops_changed:
-            point = reopened(point)
         runner = Runner(lattice, gamma, params, options=options, relax_options=ropts, resume=point)
+        if stops_changed:
+            again = reopened(point, options, runner.p_max_index, stops_changed)
+            if again is not point:
+                runner = Runner(lattice, gamma, params, options=options, relax_options=ropts,
+                                resume=again)  # fmt: skip
         cb.call("on_message", f"resuming from {CKPT_DIR}/{f.name} (after event {n0})")
         if runner.onset_index != manifest.get("onset_index", runner.onset_index):
             raise RunDirError(f"refusing to resume {path}: onset index differs from the manifest")
