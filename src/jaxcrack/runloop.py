@@ -366,8 +366,10 @@ def resume_dir(
     the old stop are those of a run started with the new one, so the fingerprint (of the run as
     it was started) is kept and ``run.json`` records them as ``stops`` and in the session
     (after a ``p_max`` stop, the next event's ``p_steps`` counts only the pressure steps of the
-    new session). A ``max_events`` at or below the events already run is refused. Returns a
-    :class:`RunOutcome`.
+    new session). A moved condition that the run already meets (a ``max_events`` at or below
+    the events run, a dry fraction or depth already reached) is refused, and a run stays
+    finished while any condition is met at its last state (:func:`~jaxcrack.checkpoints.reopened`).
+    Returns a :class:`RunOutcome`.
     """
 
     path = Path(path)
