@@ -269,6 +269,49 @@ def test_rundir_store_resumes_with_tunables_and_more_checkpoints(
     assert not np.array_equal(np.asarray(a.iterations), np.asarray(b.iterations))
 
 
+def test_rundir_store_moves_the_stop_of_a_finished_run(rundir_fig2, tmp_path):
+    """``--stop max_events=26`` on the finished 20-event smoke run: the run goes on from its
+    last event to 26 under its key, the pack follows (a fresh folder holding only the pack
+    loads 26 events), the JSON names the moved stop, the same command again computes nothing,
+    and a stop the run has passed, or --stop without a run directory store, is refused."""
+    import shutil
+
+    out, d = rundir_fig2
+    assert d["run"]["n_events"] == 20 and d["run"]["stop_reason"] == "max_events"
+    shutil.copytree(out / "runs", tmp_path / "runs")
+    argv = ["--scale", "smoke", "--store", "rundir", "--out", str(tmp_path), "--no-progress"]
+    fig2 = _mod("fig2_drying")
+    got = fig2.main(argv + ["--stop", "max_events=26"])
+    assert got["run"]["n_events"] == 26 and got["run"]["stop_reason"] == "max_events"
+    assert got["run"]["stops_moved"] == {"max_events": 26} and not got["run"]["cached"]
+    a, b = _events(out), _events(tmp_path)
+    for name in a._fields:  # the first 20 events are the finished run's
+        np.testing.assert_array_equal(
+            np.asarray(getattr(a, name)), np.asarray(getattr(b, name))[:20]
+        )
+    (run,) = (tmp_path / ".runs").iterdir()
+    m = json.loads((run / "run.json").read_text())
+    assert m["stops"] == {"max_events": 26} and len(m["sessions"]) == 2
+    assert m["options"]["max_events"] == 20  # the run as it was started (its key)
+    again = fig2.main(argv + ["--stop", "max_events=26"])
+    assert again["run"]["cached"] and again["run"]["n_events"] == 26
+    assert len(json.loads((run / "run.json").read_text())["sessions"]) == 2
+    with pytest.raises(SystemExit, match="max_events must exceed the 26 events already run"):
+        fig2.main(argv + ["--stop", "max_events=22"])
+    fresh = tmp_path / "fresh"
+    shutil.copytree(tmp_path / "runs", fresh / "runs")
+    from_pack = fig2.main([*argv[:4], "--out", str(fresh), "--no-progress"])["run"]
+    assert from_pack["n_events"] == 26 and from_pack["cached"]
+    for bad, msg in [
+        (["--stop", "max_events=abc"], "--stop: max_events needs an integer or 'none'"),
+        (["--stop", "max_events=30", "--draw-unfinished"], "cannot go with --stop"),
+    ]:
+        with pytest.raises(SystemExit, match=msg):
+            fig2.main(argv + bad)
+    with pytest.raises(SystemExit, match="--stop and --keep-checkpoints need --store rundir"):
+        fig2.main(["--scale", "smoke", "--stop", "max_events=30"])
+
+
 def test_draw_unfinished_draws_a_stopped_run_without_computing(tmp_path, monkeypatch):
     """--draw-unfinished makes the figure from what the store holds: a run stopped after 7
     events is drawn with those 7 events, nothing runs (a Runner would raise), the pack is left

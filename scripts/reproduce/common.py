@@ -127,6 +127,16 @@ def parser(description: str) -> argparse.ArgumentParser:
         "call computes, so that hard relaxations can be replayed (the pack keeps one)",
     )
     ap.add_argument(
+        "--stop",
+        action="append",
+        default=None,
+        metavar="NAME=VALUE",
+        help="with --store rundir, move a stop condition (jaxcrack.options.STOP_OPTION_NAMES: "
+        "max_events, stop_dry_fraction, stop_depth, p_max; 'none' drops one) of every run this "
+        "call resumes, finished runs included, which then go on from their last event; the "
+        "run keeps its key, and its run.json records the moved stops (repeatable)",
+    )
+    ap.add_argument(
         "--progress",
         action=argparse.BooleanOptionalAction,
         default=None,
@@ -156,9 +166,17 @@ def resolve(args: argparse.Namespace) -> argparse.Namespace:
         args.tunables = tunables = parse_tunables(getattr(args, "tunable", None))
     except ValueError as exc:
         raise SystemExit(f"--tunable: {exc}") from None
+    from jaxcrack.options import parse_stop
+
+    try:
+        args.stops = stops = dict(parse_stop(t) for t in getattr(args, "stop", None) or ())
+    except ValueError as exc:
+        raise SystemExit(f"--stop: {exc}") from None
+    if stops and getattr(args, "draw_unfinished", False):
+        raise SystemExit("--draw-unfinished computes nothing; it cannot go with --stop")
     keep = getattr(args, "keep_checkpoints", None)
-    if (tunables or keep is not None) and args.store != "rundir":
-        raise SystemExit("--tunable and --keep-checkpoints need --store rundir")
+    if (tunables or stops or keep is not None) and args.store != "rundir":
+        raise SystemExit("--tunable, --stop and --keep-checkpoints need --store rundir")
     if keep is not None and keep < 2:
         raise SystemExit(f"--keep-checkpoints must be an integer >= 2, got {keep}")
     # --draw-unfinished: key -> {"events", "stop_reason"} of each run this call draws before it
@@ -575,7 +593,8 @@ def _run_dir(args, spec, keep_snapshots, load=True):
 
     cb = Callbacks(on_event=on_event, on_checkpoint=on_checkpoint, on_message=on_message)
     m = _manifest(local)
-    cached = m is not None and m.get("status") == "finished"
+    moved = _moved_stops(m, getattr(args, "stops", None), key)
+    cached = m is not None and m.get("status") == "finished" and not moved
     drawn_unfinished = not cached and getattr(args, "draw_unfinished", False)
     if drawn_unfinished and m is None:
         raise SystemExit(f"--draw-unfinished: run {key} ({spec}) has no stored events yet")
@@ -586,13 +605,7 @@ def _run_dir(args, spec, keep_snapshots, load=True):
             # Counted in run.json (n_nonconverged), as the pickle store counts the warnings.
             warnings.filterwarnings("ignore", message=".*converge.*")
             if m is not None:
-                outcome = resume_dir(
-                    local,
-                    tunables=getattr(args, "tunables", None) or None,
-                    keep_checkpoints=getattr(args, "keep_checkpoints", None),
-                    should_stop=should_stop,
-                    callbacks=cb,
-                )
+                outcome = _resume(resume_dir, local, args, moved, should_stop, cb)
                 if counted["snapshots_left_out"]:
                     on_message(
                         f"resumed without {counted['snapshots_left_out']} snapshot(s) that "
@@ -620,6 +633,9 @@ def _run_dir(args, spec, keep_snapshots, load=True):
                     callbacks=cb,
                     **stops,
                 )
+                moved = _moved_stops(_manifest(local), getattr(args, "stops", None), key)
+                if moved and outcome.status == "finished":
+                    outcome = _resume(resume_dir, local, args, moved, should_stop, cb)
         if outcome.status == "interrupted":
             n_ev = outcome.result.n_events
             raise Interrupted(f"run {key} stopped after {n_ev} events; packed into {pack}")
@@ -633,9 +649,42 @@ def _run_dir(args, spec, keep_snapshots, load=True):
     m = _manifest(local)
     res.wall_s = float(m.get("wall_time_s") or 0.0)
     res.n_warnings = int(m.get("n_nonconverged") or 0)
+    res.stops_moved = dict(m.get("stops") or {})
     res.cached = cached
     res.spec = spec
     return res
+
+
+def _moved_stops(manifest, stops, key: str) -> dict:
+    """The stop conditions of ``--stop`` (``args.stops``) that differ from those of a stored
+    run (its ``run.json``, or None) as it stands, validated as ``resume_dir`` validates them
+    (SystemExit naming the run; a moved condition already met is refused: a run cannot be
+    shortened). Unchanged ones are left out, so that the same command run again does not
+    resume a run that already reached its moved stop."""
+    if not stops or manifest is None:
+        return {}
+    from jaxcrack.options import current_options, stop_changes
+
+    now = current_options(manifest)
+    moved = {k: v for k, v in stops.items() if now.get(k) != v}
+    try:
+        stop_changes(now, moved, int(manifest.get("n_events") or 0))
+    except ValueError as exc:
+        raise SystemExit(f"--stop: run {key}: {exc}") from None
+    return moved
+
+
+def _resume(resume_dir, local, args, stops, should_stop, cb):
+    """:func:`jaxcrack.runloop.resume_dir` of a stored run with this call's tunables,
+    checkpoints kept and moved stops."""
+    return resume_dir(
+        local,
+        tunables=getattr(args, "tunables", None) or None,
+        keep_checkpoints=getattr(args, "keep_checkpoints", None),
+        stops=stops or None,
+        should_stop=should_stop,
+        callbacks=cb,
+    )
 
 
 def nonconverged_fraction(res) -> float:
@@ -650,7 +699,7 @@ def nonconverged_fraction(res) -> float:
 def run_summary(res) -> dict:
     obs = res.observables
     last = res.n_events - 1
-    return {
+    out = {
         "n_events": res.n_events,
         "stop_reason": res.stop_reason,
         "p_first": float(res.events.p[0]) if res.n_events else None,
@@ -663,6 +712,9 @@ def run_summary(res) -> dict:
         "wall_s": float(getattr(res, "wall_s", 0.0)),
         "cached": bool(getattr(res, "cached", False)),
     }
+    if getattr(res, "stops_moved", None):
+        out["stops_moved"] = res.stops_moved
+    return out
 
 
 def _prefetch_task(out: str, scale: str, spec: dict, keep_snapshots=None) -> str:
