@@ -302,6 +302,13 @@ def test_rundir_store_moves_the_stop_of_a_finished_run(rundir_fig2, tmp_path):
     shutil.copytree(tmp_path / "runs", fresh / "runs")
     from_pack = fig2.main([*argv[:4], "--out", str(fresh), "--no-progress"])["run"]
     assert from_pack["n_events"] == 26 and from_pack["cached"]
+    # A condition that did not end the run leaves a finished run as it is (nothing recorded);
+    # run_all forwards --stop (and --tunable, --keep-checkpoints) to the scripts.
+    same = fig2.main(argv + ["--stop", "stop_depth=0.99"])["run"]
+    assert same["cached"] and same["stops_moved"] == {"max_events": 26}
+    assert _mod("run_all").main(argv + ["--only", "fig2_drying", "--stop", "max_events=28"]) == 0
+    m = json.loads((run / "run.json").read_text())
+    assert m["n_events"] == 28 and m["stops"] == {"max_events": 28} and len(m["sessions"]) == 3
     for bad, msg in [
         (["--stop", "max_events=abc"], "--stop: max_events needs an integer or 'none'"),
         (["--stop", "max_events=30", "--draw-unfinished"], "cannot go with --stop"),

@@ -660,13 +660,18 @@ def _moved_stops(manifest, stops, key: str) -> dict:
     run (its ``run.json``, or None) as it stands, validated as ``resume_dir`` validates them
     (SystemExit naming the run; a moved condition already met is refused: a run cannot be
     shortened). Unchanged ones are left out, so that the same command run again does not
-    resume a run that already reached its moved stop."""
+    resume a run that already reached its moved stop. A finished run is resumed only where the
+    condition that ended it is among the moved ones (otherwise it would stay finished), so that
+    a ``--stop`` given to a figure of many runs (or to ``run_all.py``) leaves the others as
+    they are."""
     if not stops or manifest is None:
         return {}
     from jaxcrack.options import current_options, stop_changes
 
     now = current_options(manifest)
     moved = {k: v for k, v in stops.items() if now.get(k) != v}
+    if manifest.get("status") == "finished" and manifest.get("stop_reason") not in moved:
+        return {}
     try:
         stop_changes(now, moved, int(manifest.get("n_events") or 0))
     except ValueError as exc:

@@ -43,6 +43,11 @@ def main(argv=None):
         fwd.append("--no-cache")
     if args.draw_unfinished:
         fwd.append("--draw-unfinished")
+    for flag, values in (("--tunable", args.tunable), ("--stop", args.stop)):
+        for v in values or ():
+            fwd += [flag, v]
+    if args.keep_checkpoints is not None:
+        fwd += ["--keep-checkpoints", str(args.keep_checkpoints)]
     if args.progress is not None:
         fwd.append("--progress" if args.progress else "--no-progress")
     timings, failed, interrupted = {}, [], False
