@@ -132,9 +132,10 @@ def parser(description: str) -> argparse.ArgumentParser:
         default=None,
         metavar="NAME=VALUE",
         help="with --store rundir, move a stop condition (jaxcrack.options.STOP_OPTION_NAMES: "
-        "max_events, stop_dry_fraction, stop_depth, p_max; 'none' drops one) of every run this "
-        "call resumes, finished runs included, which then go on from their last event; the "
-        "run keeps its key, and its run.json records the moved stops (repeatable)",
+        "max_events, stop_dry_fraction, stop_depth, p_max; 'none' drops one) of the runs this "
+        "call resumes: a finished run goes on from its last event where the condition that "
+        "ended it is moved, the others are left as they are; the run keeps its key, and its "
+        "run.json records the moved stops (repeatable)",
     )
     ap.add_argument(
         "--progress",
