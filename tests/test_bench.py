@@ -389,3 +389,38 @@ def test_bench_factor_reuse_repeats_the_run_and_counts_its_factorisations(tmp_pa
             assert (r["fresh_iterations"], r["converged"]) == (r["iterations"], True), r
     fr = s["first_round"]
     assert fr["oracle_cost_grads"] <= min(fr["fresh_cost_grads"], fr["stale_cost_grads"])
+
+
+def test_late_bodies_finds_a_block_held_only_through_cells_past_the_band():
+    """scripts/late_bodies.py on a made state: the rows above a strip of cells stretched past
+    the band of g form one detached body, and moving that body rigidly is reported as the
+    detached bodies' rigid motion (share 1); the census adds up."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("late_bodies", ROOT / "scripts/late_bodies.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    lat = jc.TriangularLattice(8, 8)
+    b = 1e4
+    row = np.arange(lat.num_vertices) // lat.ny  # 0 at the surface, nx - 1 the fixed row
+    u0 = np.zeros((lat.num_vertices, 2))
+    u1 = u0.copy()
+    u1[row <= 3, 0] -= 1e-3  # rows 0-3 lifted: the cells between rows 3 and 4 stretch
+    phi = np.zeros(lat.num_cells)
+    c = mod.census(lat, b, u1, phi)
+    stretched = (row[lat.cells].min(axis=1) == 3) & (row[lat.cells].max(axis=1) == 4)
+    above = row[lat.cells].max(axis=1) <= 3
+    assert c["wet_past_band"] == stretched.sum() and c["detached_cells"] == above.sum()
+    assert c["detached_clusters"] == 1 and c["anchored_clusters"] == 1
+    assert c["anchored_cells"] + c["detached_cells"] + c["wet_past_band"] == lat.num_cells
+    assert c["floating_vertices"] == 0
+    m = mod.motion(lat, b, u0, u1)
+    assert m["detached_rigid"] == pytest.approx(1.0, abs=1e-12)
+    assert m["max_abs_du"] == pytest.approx(1e-3)
+    shares = [m[k] for k in m if k != "max_abs_du"]
+    assert sum(shares) == pytest.approx(1.0, abs=1e-12) and min(shares) >= -1e-12
+    # a rotation-free shear of the lifted rows is deformation, not rigid motion
+    u2 = u1.copy()
+    u2[row <= 3, 1] += 1e-4 * (3 - row[row <= 3])
+    m2 = mod.motion(lat, b, u1, u2)
+    assert m2["detached_deformation"] > 0.1

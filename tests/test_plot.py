@@ -92,6 +92,49 @@ def test_drawn_displacement_smooths_only_vertices_without_a_wet_cell():
         plot.plot_snapshot(lat, u, phi, p, params, floating="none")
 
 
+def test_edge_clusters_join_cells_through_edges_only():
+    """Two cells that share a vertex but no edge are two clusters; a cluster is anchored when
+    one of its cells touches the fixed row; every shared edge of masked cells lies inside one
+    cluster; cells outside the mask are -1."""
+    from jaxcrack.drawing import edge_clusters
+
+    lat = jaxcrack.TriangularLattice(8, 8)
+    c, nbr, fixed = lat.cells, lat.neighbors, lat.fixed_vertices
+    bottom = np.flatnonzero(fixed[c].any(axis=1))
+    m0 = int(bottom[0])
+    edge_nbrs = set(int(x) for x in nbr[m0] if x >= 0)
+    hinge = [
+        m
+        for m in range(lat.num_cells)
+        if m != m0 and m not in edge_nbrs and len(set(c[m]) & set(c[m0])) == 1
+        and not fixed[c[m]].any()
+    ]  # fmt: skip
+    assert hinge, "the lattice has a cell meeting m0 at one vertex only"
+    mask = np.zeros(lat.num_cells, bool)
+    mask[[m0, hinge[0]]] = True
+    label, anchored = edge_clusters(lat, mask)
+    assert label[m0] != label[hinge[0]] and sorted(label[mask]) == [0, 1]
+    assert anchored[m0] and not anchored[hinge[0]]
+    assert np.all(label[~mask] == -1) and not anchored[~mask].any()
+    # a cell and its edge neighbour: one cluster, anchored through the bottom cell
+    mask[:] = False
+    mask[[m0, min(edge_nbrs)]] = True
+    label, anchored = edge_clusters(lat, mask)
+    assert label[m0] == label[min(edge_nbrs)] == 0 and anchored[mask].all()
+    # random masks: both ends of every masked shared edge carry one label
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        mask = rng.random(lat.num_cells) < 0.6
+        label, anchored = edge_clusters(lat, mask)
+        a, k = np.nonzero((nbr >= 0) & mask[:, None])
+        b = nbr[a, k]
+        both = mask[b]
+        assert np.all(label[a[both]] == label[b[both]])
+        assert np.array_equal(anchored, mask & np.isin(label, label[mask & fixed[c].any(axis=1)]))
+    with pytest.raises(ValueError, match=r"mask must have shape \(M,\)"):
+        edge_clusters(lat, np.ones(3, bool))
+
+
 def test_cell_polygons_unwrap_seam_and_orientation():
     lat = jaxcrack.TriangularLattice(6, 6)
     polys = plot.cell_polygons(lat)

@@ -1,7 +1,8 @@
 """The geometry of a drawn snapshot, in NumPy: per-cell strains, the triangles in plot
-coordinates, and the displacements to draw where the energy leaves them free.
+coordinates, the clusters of cells held together through shared edges, and the displacements
+to draw where the energy leaves them free.
 
-Behind :mod:`jaxcrack.plot` (which re-exports these three functions). Plot coordinates: the
+Behind :mod:`jaxcrack.plot` (which re-exports all but :func:`edge_clusters`). Plot coordinates: the
 horizontal axis is ``y`` (periodic direction), the vertical axis is the depth ``x`` pointing down.
 """
 
@@ -9,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["volumetric_strain_np", "cell_polygons", "drawn_displacement"]
+__all__ = ["volumetric_strain_np", "cell_polygons", "edge_clusters", "drawn_displacement"]
 
 
 def _displacements(lattice, u) -> np.ndarray:
@@ -54,6 +55,47 @@ def cell_polygons(lattice, u=None, scale: float = 1.0) -> np.ndarray:
     return ref[..., ::-1].copy()
 
 
+def edge_clusters(lattice, mask) -> tuple[np.ndarray, np.ndarray]:
+    """The clusters of the cells of ``mask`` that hang together through shared edges, and
+    which of them are anchored (hold a cell with a vertex in the fixed bottom row).
+
+    Only a shared edge transmits a force that pins two cells' relative motion; clusters that
+    meet through single vertices (a hinge) or through cells outside ``mask`` can move rigidly
+    against each other. With ``mask`` the wet cells this is what :func:`drawn_displacement`
+    draws exactly; with ``mask`` the cells of nonzero stiffness (``b tr U <= 1``) it splits a
+    late state into the bodies whose rigid motions cost no elastic energy
+    (``scripts/late_bodies.py``).
+
+    Args:
+      lattice: :class:`~jaxcrack.TriangularLattice`.
+      mask: ``(M,)`` boolean, the cells that count.
+
+    Returns:
+      ``(label, anchored)``: ``label (M,)`` int, the cluster of each cell of ``mask`` (numbered
+      from 0) and -1 outside it; ``anchored (M,)`` bool, the cells of ``mask`` in an anchored
+      cluster.
+    """
+    import scipy.sparse as sp
+    import scipy.sparse.csgraph as csgraph
+
+    mask = np.asarray(mask, dtype=bool)
+    m = lattice.num_cells
+    if mask.shape != (m,):
+        raise ValueError(f"mask must have shape (M,) = ({m},), got {mask.shape}")
+    nbr = lattice.neighbors
+    a, k = np.nonzero((nbr >= 0) & mask[:, None])
+    b = nbr[a, k]
+    keep = mask[b]
+    graph = sp.coo_matrix((np.ones(int(keep.sum())), (a[keep], b[keep])), shape=(m, m))
+    _, label = csgraph.connected_components(graph, directed=False)
+    # Renumber the clusters of the masked cells 0, 1, ... (cells outside are singletons).
+    _, label = np.unique(np.where(mask, label, -1), return_inverse=True)
+    label = np.where(mask, label - int(not mask.all()), -1)
+    bottom = mask & lattice.fixed_vertices[lattice.cells].any(axis=1)
+    anchored = mask & np.isin(label, np.unique(label[bottom]))
+    return label, anchored
+
+
 def drawn_displacement(lattice, u, phi) -> np.ndarray:
     """Displacements to draw, ``(N, 2)``: ``u`` where the energy fixes it, smoothed elsewhere.
 
@@ -73,7 +115,6 @@ def drawn_displacement(lattice, u, phi) -> np.ndarray:
       phi: ``(M,)`` dry mask (1/True dry).
     """
     import scipy.sparse as sp
-    import scipy.sparse.csgraph as csgraph
     import scipy.sparse.linalg as spla
 
     u = _displacements(lattice, u)
@@ -82,16 +123,7 @@ def drawn_displacement(lattice, u, phi) -> np.ndarray:
         raise ValueError(f"phi must have shape (M,) = ({lattice.num_cells},), got {phi.shape}")
     fixed = lattice.fixed_vertices
     c = lattice.cells
-    m = lattice.num_cells
-    wet = phi <= 0.5
-    nbr = lattice.neighbors
-    a, k = np.nonzero((nbr >= 0) & wet[:, None])
-    b = nbr[a, k]
-    keep = wet[b]
-    graph = sp.coo_matrix((np.ones(int(keep.sum())), (a[keep], b[keep])), shape=(m, m))
-    _, label = csgraph.connected_components(graph, directed=False)
-    anchored = np.unique(label[wet & fixed[c].any(axis=1)])
-    attached = wet & np.isin(label, anchored)
+    _, attached = edge_clusters(lattice, phi <= 0.5)
     given = fixed.copy()
     given[c[attached].ravel()] = True
     free = np.flatnonzero(~given)
