@@ -12,9 +12,10 @@ those in no cell of nonzero stiffness.
 For pairs of states (``--motion A:B``; a flip and its relaxation apart when the checkpoints
 are consecutive), the change ``du = u_B - u_A`` is split by the clusters of state B. For each
 cluster it is the best rigid motion of its own vertices (a translation and a small rotation,
-least squares; the periodic direction unwrapped about the cluster's first vertex) plus the
-rest (its deformation). Vertices that lie in several clusters or in none are counted
-apart. Each part is reported as a share of ``sum |du|^2``.
+least squares, in coordinates unwrapped along the cluster's own edges; a cluster that wraps
+round the periodic direction gets the two translations only) plus the rest (its
+deformation). Vertices that lie in several clusters or in none are counted apart. Each
+part is reported as a share of ``sum |du|^2``.
 
     python scripts/late_bodies.py RUNDIR --census 5985 6000 --motion 5909:5910 5931:5933 \\
         --out late_bodies.json
@@ -75,6 +76,33 @@ def census(lattice, b: float, u, phi) -> dict:
     )
 
 
+def unwrapped(lattice, cells_k) -> tuple[np.ndarray, bool]:
+    """Vertex positions ``(N, 2)`` of one cluster (its cells ``cells_k (m, 3)``) with the
+    periodic ``y`` unwrapped along the cluster's edges from its first vertex, and whether the
+    cluster wraps round the periodic direction (then no unwrapping is consistent, and a
+    rotation is not a rigid motion of it). Rows of vertices outside the cluster are unused."""
+    import scipy.sparse as sp
+    import scipy.sparse.csgraph as csgraph
+
+    pos = np.array(lattice.positions, dtype=np.float64)
+    width = float(lattice.ny)
+    a = cells_k[:, [0, 1, 2]].ravel()
+    c = cells_k[:, [1, 2, 0]].ravel()
+    n = lattice.num_vertices
+    graph = sp.coo_matrix((np.ones(a.size), (a, c)), shape=(n, n))
+    order, pred = csgraph.breadth_first_order(graph, int(cells_k[0, 0]), directed=False)
+
+    def image(dy):
+        return (dy + width / 2) % width - width / 2
+
+    y = pos[:, 1].copy()
+    for v in order[1:]:
+        y[v] = y[pred[v]] + image(pos[v, 1] - pos[pred[v], 1])
+    wraps = bool(np.any(np.abs((y[c] - y[a]) - image(pos[c, 1] - pos[a, 1])) > 1e-9))
+    pos[:, 1] = y
+    return pos, wraps
+
+
 def motion(lattice, b: float, u0, u1) -> dict:
     """Shares of ``sum |du|^2`` by the clusters of the state ``u1`` (module docstring)."""
     du = np.where(lattice.fixed_vertices[:, None], 0.0, u1 - u0)
@@ -93,14 +121,16 @@ def motion(lattice, b: float, u0, u1) -> dict:
     parts = dict.fromkeys(
         ("detached_rigid", "detached_deformation", "anchored_rigid", "anchored_deformation"), 0.0
     )
-    pos, width = lattice.positions, float(lattice.ny)
+    wrapping = 0
     for k in np.unique(owner[owner >= 0]):
         vv = np.flatnonzero(owner == k)
-        x = pos[vv] - pos[vv[0]]
-        x[:, 1] = (x[:, 1] + width / 2) % width - width / 2
-        x = x - x.mean(axis=0)
-        A = np.zeros((2 * vv.size, 3))
-        A[0::2, 0], A[1::2, 1], A[0::2, 2], A[1::2, 2] = 1.0, 1.0, -x[:, 1], x[:, 0]
+        pos, wraps = unwrapped(lattice, cells[label == k])
+        wrapping += wraps
+        x = pos[vv] - pos[vv].mean(axis=0)
+        A = np.zeros((2 * vv.size, 2 if wraps else 3))
+        A[0::2, 0], A[1::2, 1] = 1.0, 1.0
+        if not wraps:
+            A[0::2, 2], A[1::2, 2] = -x[:, 1], x[:, 0]
         d = du[vv].ravel()
         coef = np.linalg.lstsq(A, d, rcond=None)[0]
         rigid = A @ coef
@@ -111,6 +141,7 @@ def motion(lattice, b: float, u0, u1) -> dict:
     out = {name: v / total if total > 0 else 0.0 for name, v in parts.items()}
     out["shared_or_floating_vertices"] = rest / total if total > 0 else 0.0
     out["max_abs_du"] = float(np.abs(du).max())
+    out["wrapping_clusters"] = int(wrapping)
     return out
 
 

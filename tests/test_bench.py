@@ -417,10 +417,17 @@ def test_late_bodies_finds_a_block_held_only_through_cells_past_the_band():
     m = mod.motion(lat, b, u0, u1)
     assert m["detached_rigid"] == pytest.approx(1.0, abs=1e-12)
     assert m["max_abs_du"] == pytest.approx(1e-3)
-    shares = [m[k] for k in m if k != "max_abs_du"]
+    assert m["wrapping_clusters"] == 2  # the lifted rows and the rows below go round
+    shares = [m[k] for k in m if k not in ("max_abs_du", "wrapping_clusters")]
     assert sum(shares) == pytest.approx(1.0, abs=1e-12) and min(shares) >= -1e-12
     # a rotation-free shear of the lifted rows is deformation, not rigid motion
     u2 = u1.copy()
     u2[row <= 3, 1] += 1e-4 * (3 - row[row <= 3])
     m2 = mod.motion(lat, b, u1, u2)
     assert m2["detached_deformation"] > 0.1
+    # one cell is one triangle in unwrapped coordinates, also across the periodic seam
+    raw = np.ptp(lat.positions[lat.cells][:, :, 1], axis=1)
+    assert raw.max() > lat.ny / 2  # some cells straddle the seam
+    for k in range(lat.num_cells):
+        pos, wraps = mod.unwrapped(lat, lat.cells[[k]])
+        assert not wraps and np.ptp(pos[lat.cells[k], 1]) <= 1.0 + 1e-12

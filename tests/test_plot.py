@@ -131,6 +131,11 @@ def test_edge_clusters_join_cells_through_edges_only():
         both = mask[b]
         assert np.all(label[a[both]] == label[b[both]])
         assert np.array_equal(anchored, mask & np.isin(label, label[mask & fixed[c].any(axis=1)]))
+    # all cells: one anchored cluster; none: no cluster
+    label, anchored = edge_clusters(lat, np.ones(lat.num_cells, bool))
+    assert np.all(label == 0) and anchored.all()
+    label, anchored = edge_clusters(lat, np.zeros(lat.num_cells, bool))
+    assert np.all(label == -1) and not anchored.any()
     with pytest.raises(ValueError, match=r"mask must have shape \(M,\)"):
         edge_clusters(lat, np.ones(3, bool))
 

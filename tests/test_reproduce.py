@@ -309,6 +309,10 @@ def test_rundir_store_moves_the_stop_of_a_finished_run(rundir_fig2, tmp_path):
     assert _mod("run_all").main(argv + ["--only", "fig2_drying", "--stop", "max_events=28"]) == 0
     m = json.loads((run / "run.json").read_text())
     assert m["n_events"] == 28 and m["stops"] == {"max_events": 28} and len(m["sessions"]) == 3
+    # a moved condition the run has already met is refused when the run is reopened
+    with pytest.raises(SystemExit, match=r"--stop: run .*stop_dry_fraction = 0.1 is already met"):
+        fig2.main(argv + ["--stop", "max_events=30", "--stop", "stop_dry_fraction=0.1"])
+    assert json.loads((run / "run.json").read_text())["n_events"] == 28
     for bad, msg in [
         (["--stop", "max_events=abc"], "--stop: max_events needs an integer or 'none'"),
         (["--stop", "max_events=30", "--draw-unfinished"], "cannot go with --stop"),
@@ -317,6 +321,31 @@ def test_rundir_store_moves_the_stop_of_a_finished_run(rundir_fig2, tmp_path):
             fig2.main(argv + bad)
     with pytest.raises(SystemExit, match="--stop and --keep-checkpoints need --store rundir"):
         fig2.main(["--scale", "smoke", "--stop", "max_events=30"])
+
+
+def test_rundir_store_moves_the_stop_of_an_unfinished_run_after_its_own(
+    rundir_fig2, tmp_path, monkeypatch
+):
+    """A run stopped after 7 events and resumed with ``--stop max_events=24`` first finishes
+    with its own stops (20 events, max_events), then goes on to 24: its first 20 events are the
+    uninterrupted run's. A value out of range is refused before anything runs."""
+    common = _mod("common")
+    out, _ = rundir_fig2
+    argv = ["--scale", "smoke", "--store", "rundir", "--out", str(tmp_path), "--no-progress"]
+    with pytest.raises(SystemExit, match=r"--stop: stop_depth must lie in \(0.0, 1.0\]"):
+        _mod("fig2_drying").main(argv + ["--stop", "stop_depth=5"])
+    assert not (tmp_path / ".runs").exists() or not any((tmp_path / ".runs").iterdir())
+    monkeypatch.setattr(common, "STOP_AFTER_EVENTS", 7)
+    with pytest.raises(common.Interrupted):
+        _fig2_rundir(tmp_path)
+    monkeypatch.setattr(common, "STOP_AFTER_EVENTS", None)
+    got = _mod("fig2_drying").main(argv + ["--stop", "max_events=24"])["run"]
+    assert got["n_events"] == 24 and got["stops_moved"] == {"max_events": 24}
+    (run,) = (tmp_path / ".runs").iterdir()
+    m = json.loads((run / "run.json").read_text())
+    assert [s["from_event"] for s in m["sessions"]] == [0, 7, 20]
+    a, b = _events(out), _events(tmp_path)
+    np.testing.assert_array_equal(np.asarray(a.cell), np.asarray(b.cell)[:20])
 
 
 def test_draw_unfinished_draws_a_stopped_run_without_computing(tmp_path, monkeypatch):

@@ -124,7 +124,8 @@ def parser(description: str) -> argparse.ArgumentParser:
         default=None,
         metavar="N",
         help="with --store rundir, keep the newest N (>= 2) local checkpoints of each run this "
-        "call computes, so that hard relaxations can be replayed (the pack keeps one)",
+        "call computes in its own process, so that hard relaxations can be replayed (the pack "
+        "keeps one)",
     )
     ap.add_argument(
         "--stop",
@@ -132,10 +133,11 @@ def parser(description: str) -> argparse.ArgumentParser:
         default=None,
         metavar="NAME=VALUE",
         help="with --store rundir, move a stop condition (jaxcrack.options.STOP_OPTION_NAMES: "
-        "max_events, stop_dry_fraction, stop_depth, p_max; 'none' drops one) of the runs this "
-        "call resumes: a finished run goes on from its last event where the condition that "
-        "ended it is moved, the others are left as they are; the run keeps its key, and its "
-        "run.json records the moved stops (repeatable)",
+        "max_events, stop_dry_fraction, stop_depth, p_max; 'none' switches one of the first "
+        "three off and sets p_max back to its default) of the runs this call finds finished: a "
+        "run goes on from its last event where the condition that ended it is moved, the "
+        "others are left as they are (an unfinished run first finishes with its own stops); "
+        "the run keeps its key, and its run.json records the moved stops (repeatable)",
     )
     ap.add_argument(
         "--progress",
@@ -161,16 +163,15 @@ def resolve(args: argparse.Namespace) -> argparse.Namespace:
         raise SystemExit(
             "--draw-unfinished needs --store rundir (the pickle store keeps only finished runs)"
         )
-    from jaxcrack.options import parse_tunables
+    from jaxcrack.options import RunOptions, parse_stop, parse_tunables
 
     try:
         args.tunables = tunables = parse_tunables(getattr(args, "tunable", None))
     except ValueError as exc:
         raise SystemExit(f"--tunable: {exc}") from None
-    from jaxcrack.options import parse_stop
-
     try:
         args.stops = stops = dict(parse_stop(t) for t in getattr(args, "stop", None) or ())
+        RunOptions(**{k: v for k, v in stops.items() if v is not None})  # the valid ranges
     except ValueError as exc:
         raise SystemExit(f"--stop: {exc}") from None
     if stops and getattr(args, "draw_unfinished", False):
@@ -556,7 +557,7 @@ def _stop_file(out: Path) -> Path:
 
 
 def _run_dir(args, spec, keep_snapshots, load=True):
-    from jaxcrack.runloop import Callbacks, resume_dir, simulate_to_dir
+    from jaxcrack.runloop import Callbacks, simulate_to_dir
 
     key = _key(spec)
     local = args.out / ".runs" / key
@@ -594,7 +595,8 @@ def _run_dir(args, spec, keep_snapshots, load=True):
 
     cb = Callbacks(on_event=on_event, on_checkpoint=on_checkpoint, on_message=on_message)
     m = _manifest(local)
-    moved = _moved_stops(m, getattr(args, "stops", None), key)
+    stops_asked = getattr(args, "stops", None)
+    moved = _moved_stops(m, stops_asked, key)
     cached = m is not None and m.get("status") == "finished" and not moved
     drawn_unfinished = not cached and getattr(args, "draw_unfinished", False)
     if drawn_unfinished and m is None:
@@ -606,7 +608,8 @@ def _run_dir(args, spec, keep_snapshots, load=True):
             # Counted in run.json (n_nonconverged), as the pickle store counts the warnings.
             warnings.filterwarnings("ignore", message=".*converge.*")
             if m is not None:
-                outcome = _resume(resume_dir, local, args, moved, should_stop, cb)
+                # An unfinished run first goes on with its own stops (moved ones: below).
+                outcome = _resume(local, args, moved, key, should_stop, cb)
                 if counted["snapshots_left_out"]:
                     on_message(
                         f"resumed without {counted['snapshots_left_out']} snapshot(s) that "
@@ -634,9 +637,12 @@ def _run_dir(args, spec, keep_snapshots, load=True):
                     callbacks=cb,
                     **stops,
                 )
-                moved = _moved_stops(_manifest(local), getattr(args, "stops", None), key)
-                if moved and outcome.status == "finished":
-                    outcome = _resume(resume_dir, local, args, moved, should_stop, cb)
+            if stops_asked and not moved and outcome.status == "finished":
+                # A run computed or finished in this call, with the stops it was started with:
+                # now the moved ones, by the rule for finished runs.
+                moved = _moved_stops(_manifest(local), stops_asked, key)
+                if moved:
+                    outcome = _resume(local, args, moved, key, should_stop, cb)
         if outcome.status == "interrupted":
             n_ev = outcome.result.n_events
             raise Interrupted(f"run {key} stopped after {n_ev} events; packed into {pack}")
@@ -657,21 +663,21 @@ def _run_dir(args, spec, keep_snapshots, load=True):
 
 
 def _moved_stops(manifest, stops, key: str) -> dict:
-    """The stop conditions of ``--stop`` (``args.stops``) that differ from those of a stored
-    run (its ``run.json``, or None) as it stands, validated as ``resume_dir`` validates them
-    (SystemExit naming the run; a moved condition already met is refused: a run cannot be
-    shortened). Unchanged ones are left out, so that the same command run again does not
-    resume a run that already reached its moved stop. A finished run is resumed only where the
-    condition that ended it is among the moved ones (otherwise it would stay finished), so that
-    a ``--stop`` given to a figure of many runs (or to ``run_all.py``) leaves the others as
-    they are."""
-    if not stops or manifest is None:
+    """The stop conditions of ``--stop`` (``args.stops``) that a *finished* stored run (its
+    ``run.json``; None or an unfinished run give ``{}``: it goes on with its own stops first)
+    takes: those that differ from its current ones, and only where the condition that ended it
+    is among them (otherwise it stays finished, so a ``--stop`` given to a figure of many runs,
+    or to ``run_all.py``, leaves the others as they are). Unchanged values are left out, so the
+    same command run again resumes nothing. A ``max_events`` at or below the events run is
+    refused here (SystemExit naming the run); a dry fraction or depth already reached is
+    refused when the run is reopened (:func:`_resume`)."""
+    if not stops or manifest is None or manifest.get("status") != "finished":
         return {}
     from jaxcrack.options import current_options, stop_changes
 
     now = current_options(manifest)
     moved = {k: v for k, v in stops.items() if now.get(k) != v}
-    if manifest.get("status") == "finished" and manifest.get("stop_reason") not in moved:
+    if manifest.get("stop_reason") not in moved:
         return {}
     try:
         stop_changes(now, moved, int(manifest.get("n_events") or 0))
@@ -680,17 +686,25 @@ def _moved_stops(manifest, stops, key: str) -> dict:
     return moved
 
 
-def _resume(resume_dir, local, args, stops, should_stop, cb):
+def _resume(local, args, stops, key, should_stop, cb):
     """:func:`jaxcrack.runloop.resume_dir` of a stored run with this call's tunables,
-    checkpoints kept and moved stops."""
-    return resume_dir(
-        local,
-        tunables=getattr(args, "tunables", None) or None,
-        keep_checkpoints=getattr(args, "keep_checkpoints", None),
-        stops=stops or None,
-        should_stop=should_stop,
-        callbacks=cb,
-    )
+    checkpoints kept and moved ``stops``; a moved stop the run has already met ends the script
+    with the library's reason (a run cannot be shortened)."""
+    from jaxcrack.runloop import resume_dir
+
+    try:
+        return resume_dir(
+            local,
+            tunables=getattr(args, "tunables", None) or None,
+            keep_checkpoints=getattr(args, "keep_checkpoints", None),
+            stops=stops or None,
+            should_stop=should_stop,
+            callbacks=cb,
+        )
+    except ValueError as exc:
+        if not stops:
+            raise
+        raise SystemExit(f"--stop: run {key}: {exc}") from None
 
 
 def nonconverged_fraction(res) -> float:

@@ -64,6 +64,11 @@ def main(argv=None):
             interrupted = True
             timings[name] = time.time() - t
             break
+        except SystemExit as exc:
+            # A refusal of one script (a --stop that one of its runs cannot take) ends that
+            # script only; its message names the run.
+            print(f"== {name}: {exc}", flush=True)
+            failed.append(name)
         except Exception:
             traceback.print_exc()
             failed.append(name)
