@@ -114,3 +114,32 @@ def test_default_solver_reaches_plain_lbfgs_flip_sequence():
         assert np.allclose(a.events.margin, b.events.margin, rtol=0, atol=1e-8)
         # and it is cheaper
         assert np.median(a.events.grad_evals) < np.median(b.events.grad_evals)
+
+
+def test_cell_hessians_give_cells_just_past_the_band_their_in_band_block():
+    """With ``window``, a cell expanded to ``1 < b tr U < 1 + window`` takes the PSD block of
+    its gradient moved back to ``b tr U = 0.999`` (deviator kept); cells further out keep their
+    zero block and cells in the band are unchanged."""
+    from jaxcrack.mechanics import displacement_gradient
+
+    lat = jc.TriangularLattice(6, 6)
+    prm = jc.Params(1e5, 2e4, 1e-3)
+    row = np.arange(lat.num_vertices) // lat.ny
+    u = np.zeros((lat.num_vertices, 2))
+    u[row <= 2, 0] -= 1e-3  # the cells between rows 2 and 3 stretch to b tr U ~ 11.5
+    u = jnp.asarray(u)
+    s = prm.b * np.asarray(jc.volumetric_strain(lat, u))
+    stretched = s > 1.0
+    assert stretched.any() and np.all(s[stretched] < 20) and np.all(np.abs(s[~stretched]) < 1)
+    H0 = np.asarray(precond.cell_gradient_hessians(lat, u, prm))
+    assert np.all(H0[stretched] == 0)  # no stiffness past the band
+    near = np.asarray(precond.cell_gradient_hessians(lat, u, prm, window=20.0))
+    far = np.asarray(precond.cell_gradient_hessians(lat, u, prm, window=5.0))
+    np.testing.assert_array_equal(far, H0)
+    np.testing.assert_array_equal(near[~stretched], H0[~stretched])
+    D = np.asarray(displacement_gradient(lat, u))[stretched]
+    tr = D[:, 0, 0] + D[:, 1, 1]
+    D = D - (0.5 * (tr - 0.999 / prm.b))[:, None, None] * np.eye(2)
+    ref = np.asarray(precond.psd_gradient_hessians(jnp.asarray(D), prm.K, prm.G, prm.nu, prm.b))
+    np.testing.assert_allclose(near[stretched], ref, rtol=1e-12, atol=0)
+    assert np.all(np.abs(near[stretched]).max(axis=(1, 2, 3, 4)) > 0)

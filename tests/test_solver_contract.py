@@ -333,3 +333,12 @@ def test_auto_stage_3_is_current_stiffness_then_uniform_continuation():
         assert bool(info.converged), case
         x, info = stage3(tight, u0, phi, p, prm)
         assert int(info.iterations) <= 4 + 1, (case, int(info.iterations))
+
+
+def test_auto_current_with_contacts_in_the_operator_reaches_the_same_minimum():
+    """contact_window gives cells just past the band of g their in-band block in the operator
+    only: auto-current with it honours the contract and ends where the default does (the same
+    wet-cell margins); a negative window is refused naming the option."""
+    _ends_where_auto_current_does(contact_window=1.0)
+    with pytest.raises(ValueError, match="contact_window must be >= 0"):
+        jc.RelaxOptions(contact_window=-1.0)

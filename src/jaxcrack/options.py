@@ -140,6 +140,13 @@ class RelaxOptions:
     every other L-BFGS keep :data:`jaxcrack.lbfgs.MEMORY`, 10). 50 (10 before session 16)
     made whole 32x32 runs 1.04-1.10x faster and 51 late 80x80 flips 1.22x, with the same
     flip candidates (docs/benchmarks.md, "L-BFGS memory of the current-stiffness stages").
+    contact_window: the current-stiffness operators of ``"auto-current"`` (and of the rescue
+    stage it shares with ``"auto"``) give a cell expanded just past the band of g
+    (``1 < b tr U < 1 + contact_window``, where the energy has no stiffness) the element block
+    it has just inside the band (``b tr U = 0.999``, deviator kept): the stiffness of a
+    contact about to close. Only the operator changes, never the energy or gtol, so the
+    relaxed state is a minimum of J~ as before. ``0`` (the default) is bitwise the code
+    without it (docs/benchmarks.md, "Contacts in the operator").
     """
 
     solver: str = "auto"
@@ -154,6 +161,7 @@ class RelaxOptions:
     crawl_lowrank: int = 0
     crawl_patience: int = 10
     current_memory: int = 50
+    contact_window: float = 0.0
 
     def __post_init__(self):
         if self.linear_solver not in LINEAR_SOLVERS:
@@ -185,6 +193,8 @@ class RelaxOptions:
         object.__setattr__(self, "armijo_ftol", float(self.armijo_ftol))
         check_positive("stiffness_ridge", self.stiffness_ridge)
         object.__setattr__(self, "stiffness_ridge", float(self.stiffness_ridge))
+        check_positive("contact_window", self.contact_window, strict=False)
+        object.__setattr__(self, "contact_window", float(self.contact_window))
 
     @property
     def iteration_cap(self) -> int:

@@ -145,12 +145,22 @@ def psd_gradient_hessians(D, K, G, nu: float, b: float):
     return H.reshape(tr.shape + (2, 2, 2, 2))
 
 
-def cell_gradient_hessians(lattice: TriangularLattice, u, params):
+def cell_gradient_hessians(lattice: TriangularLattice, u, params, window: float = 0.0):
     """Per-cell ``H_D`` at displacements ``u (N, 2)``: ``(M, 2, 2, 2, 2)``, PSD-projected
-    (:func:`psd_gradient_hessians`)."""
+    (:func:`psd_gradient_hessians`).
+
+    ``window > 0`` (static): a cell with ``1 < b tr U < 1 + window`` (expanded just past the
+    band of g, no stiffness) takes the ``H_D`` of its state moved back to ``b tr U = 0.999``
+    along the volume mode (its deviator kept), the stiffness of a contact about to close
+    (:attr:`jaxcrack.RelaxOptions.contact_window`)."""
     from .mechanics import displacement_gradient
 
     D = displacement_gradient(lattice, u)
+    if window > 0:
+        tr = D[..., 0, 0] + D[..., 1, 1]
+        s = params.b * tr
+        shift = jnp.where((s > 1.0) & (s < 1.0 + window), 0.5 * (tr - 0.999 / params.b), 0.0)
+        D = D - shift[..., None, None] * jnp.eye(2, dtype=D.dtype)
     return psd_gradient_hessians(D, params.K, params.G, params.nu, params.b)
 
 

@@ -83,11 +83,13 @@ def preconditioner(lattice, p, params, x=None):
     return lambda q: precond.apply_inverse(lattice, factor, q)
 
 
-def hess_blocks(lattice, params):
-    """``x -> (M, 6, 6)`` element Hessians of ``f~_e``, projected onto their PSD part."""
+def hess_blocks(lattice, params, window: float = 0.0):
+    """``x -> (M, 6, 6)`` element Hessians of ``f~_e``, projected onto their PSD part (with
+    ``window``, cells just past the band take their in-band block:
+    :func:`jaxcrack.precond.cell_gradient_hessians`)."""
 
     def blocks(x):
-        H_D = precond.cell_gradient_hessians(lattice, free_to_full(lattice, x), params)
+        H_D = precond.cell_gradient_hessians(lattice, free_to_full(lattice, x), params, window)
         return element_hessians(lattice, H_D)
 
     return blocks
@@ -134,7 +136,7 @@ def current_preconditioner(pb: Problem, x, opts: RelaxOptions):
     """``q -> K(x)^{-1} q`` with ``K(x)`` the assembled element Hessians of the state ``x``,
     each projected onto its PSD part, plus ``opts.stiffness_ridge`` (:mod:`jaxcrack.blockchol`:
     exact, block-tridiagonal Cholesky, pure JAX)."""
-    k = hess_blocks(pb.lattice, pb.params)(x)
+    k = hess_blocks(pb.lattice, pb.params, opts.contact_window)(x)
     factor = blockchol.factorize(pb.lattice, k, opts.stiffness_ridge)
     return lambda q: blockchol.apply_inverse(pb.lattice, factor, q)
 
@@ -201,7 +203,7 @@ def _current_descent(
     ``memory`` (static): the L-BFGS curvature pairs kept within a round."""
     lat = pb.lattice
     if lowrank:
-        k0 = hess_blocks(lat, pb.params)(x0)
+        k0 = hess_blocks(lat, pb.params, opts.contact_window)(x0)
         f = blockchol.factorize(lat, k0, opts.stiffness_ridge)
         corr = blockchol.corrected(f, x0.shape[0], lowrank)
         state0 = (corr, k0, _band_region(pb, x0), jnp.zeros(lat.cells.shape[0], bool))
@@ -270,7 +272,7 @@ def _refresh_lowrank(pb, x, opts, state):
     corr, k0, r0, done = state
     lat = pb.lattice
     R, n = corr.W.shape
-    k = hess_blocks(lat, pb.params)(x)
+    k = hess_blocks(lat, pb.params, opts.contact_window)(x)
     r = _band_region(pb, x)
     # Only cells that were expanded past the band at the factorisation (zero blocks in K0) and
     # have re-entered it: the others' blocks change smoothly, and L-BFGS follows them.
