@@ -116,7 +116,7 @@ def motion(lattice, b: float, u0, u1) -> dict:
         shared[vv[owner[vv] >= 0]] = True
         owner[vv] = k
     owner[shared | lattice.fixed_vertices] = -1
-    is_anchored = {int(k): bool(anchored[label == k][0]) for k in np.unique(label[stiff])}
+    anchored_labels = set(np.unique(label[anchored]).tolist())
     total = float((du**2).sum())
     parts = dict.fromkeys(
         ("detached_rigid", "detached_deformation", "anchored_rigid", "anchored_deformation"), 0.0
@@ -134,7 +134,7 @@ def motion(lattice, b: float, u0, u1) -> dict:
         d = du[vv].ravel()
         coef = np.linalg.lstsq(A, d, rcond=None)[0]
         rigid = A @ coef
-        kind = "anchored" if is_anchored[int(k)] else "detached"
+        kind = "anchored" if int(k) in anchored_labels else "detached"
         parts[f"{kind}_rigid"] += float(rigid @ rigid)
         parts[f"{kind}_deformation"] += float((d - rigid) @ (d - rigid))
     rest = total - sum(parts.values())

@@ -87,10 +87,10 @@ def edge_clusters(lattice, mask) -> tuple[np.ndarray, np.ndarray]:
     b = nbr[a, k]
     keep = mask[b]
     graph = sp.coo_matrix((np.ones(int(keep.sum())), (a[keep], b[keep])), shape=(m, m))
-    _, label = csgraph.connected_components(graph, directed=False)
-    # Renumber the clusters of the masked cells 0, 1, ... (cells outside are singletons).
-    _, label = np.unique(np.where(mask, label, -1), return_inverse=True)
-    label = np.where(mask, label - int(not mask.all()), -1)
+    _, raw = csgraph.connected_components(graph, directed=False)
+    # The masked cells' clusters numbered 0, 1, ... (cells outside are singletons of raw).
+    label = np.full(m, -1)
+    label[mask] = np.unique(raw[mask], return_inverse=True)[1]
     bottom = mask & lattice.fixed_vertices[lattice.cells].any(axis=1)
     anchored = mask & np.isin(label, np.unique(label[bottom]))
     return label, anchored
