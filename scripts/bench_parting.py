@@ -44,12 +44,15 @@ from jaxcrack.mechanics import free_to_full, full_to_free, mechanical_energy  # 
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_lanes import machine, same_flips, serial  # noqa: E402
-from bench_late import CASES  # noqa: E402
+from bench_late import CASES, relax_options  # noqa: E402
 
 
-def run_to(lat, gamma, prm, solver, k):
-    """The run's state after flips 0..k-1, and the cell and grid index of its flip k."""
-    r = jc.Runner(lat, gamma, prm, options=jc.RunOptions(max_events=k + 1, solver=solver))
+def run_to(lat, gamma, prm, spec, k):
+    """The run's state after flips 0..k-1, and the cell and grid index of its flip k, with the
+    relaxation options ``spec`` (``solver[:field=value...]``, as in bench_late.py)."""
+    ro = relax_options(spec)
+    opts = jc.RunOptions(max_events=k + 1, solver=ro.solver, gtol=ro.gtol, maxiter=ro.maxiter)
+    r = jc.Runner(lat, gamma, prm, options=opts, relax_options=ro)
     while r.n_events(0) < k:
         r.step()
     state = r.state
@@ -128,7 +131,34 @@ def solvers_mode(a, lat, prm):
     report["max_dtrU_all"] = float(np.max(np.abs(trA - trB)))
     sa, sb = a.solvers
     report["J_difference"] = report["runs"][sa]["J"] - report["runs"][sb]["J"]
+    xa, xb = (full_to_free(lat, jnp.asarray(s.u)) for s in (A, B))
+    report["path"] = path_profile(tools[0], xa, xb)
+    report["tightened"] = tightened(lat, prm, gamma, phi, p, tools, {sa: A.u, sb: B.u})
     return report
+
+
+def tightened(lat, prm, gamma, phi, p, tools, states) -> dict:
+    """Each state relaxed further by Newton to ``max|grad| <= 1e-12``: whether they then meet
+    (one minimum reached from two sides of a flat valley) or stay apart (two minima), and which
+    interface cell each would flip next (the largest margin ``p (1 + tr U) - gamma``)."""
+    wet_if = np.asarray(interface_masks(lat, phi)[0])
+    out, xs = {}, []
+    for name, u in states.items():
+        u2, info = jc.relax(
+            lat, jnp.asarray(u), phi, p, prm, solver="newton", gtol=1e-12, maxiter=200
+        )
+        x = full_to_free(lat, u2)
+        xs.append(x)
+        m = np.where(wet_if, np.asarray(jc.margins(lat, u2, p, gamma)), -np.inf)
+        out[name] = dict(
+            converged=bool(info.converged),
+            **describe(tools, x),
+            most_unstable_cell=int(np.argmax(m)),
+            its_margin=float(m.max()),
+        )
+    out["max_du"] = float(jnp.max(jnp.abs(xs[0] - xs[1])))
+    out["path"] = path_profile(tools[0], xs[0], xs[1])
+    return out
 
 
 def lanes_mode(a, lat, prm):
@@ -215,7 +245,10 @@ def main(argv=None):
         "--solvers",
         nargs="+",
         default=None,
-        help="two (default: auto auto-current); with --lanes one (default: auto)",
+        help=(
+            "two specs solver[:field=value...] (default: auto auto-current); with --lanes "
+            "one solver name (default: auto)"
+        ),
     )
     ap.add_argument("--lanes", type=int, default=None, help="seeds: serial against the machine")
     ap.add_argument("--transitions", default="lanes", choices=TRANSITIONS)
@@ -239,6 +272,7 @@ def main(argv=None):
     if a.out is not None:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(text + "\n")
+    return report
 
 
 if __name__ == "__main__":

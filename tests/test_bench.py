@@ -431,3 +431,29 @@ def test_late_bodies_finds_a_block_held_only_through_cells_past_the_band():
     for k in range(lat.num_cells):
         pos, wraps = mod.unwrapped(lat, lat.cells[[k]])
         assert not wraps and np.ptp(pos[lat.cells[k], 1]) <= 1.0 + 1e-12
+
+
+def test_bench_parting_compares_two_specs_and_tightens_both_states(tmp_path):
+    """scripts/bench_parting.py takes two RelaxOptions specs (solver[:field=value...]), runs
+    both to the same event and reports each state as it is and tightened by Newton to
+    max|grad| <= 1e-12: a tightened state is converged and no higher in J~ (Newton descends),
+    and two specs that relax to one minimum meet there."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "bench_parting", ROOT / "scripts/bench_parting.py"
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    specs = ["auto-current", "auto-current:contact_window=1"]
+    out = mod.main(["--case", "ip", "--n", "6", "--events", "3", "--solvers", *specs])
+    assert out["same_phi"] and out["same_p_index"]
+    tight = out["tightened"]
+    for s in specs:
+        assert tight[s]["converged"] and tight[s]["max_grad"] <= 1e-12
+        assert tight[s]["J"] <= out["runs"][s]["J"] + 1e-12
+        assert out["runs"][s]["max_grad"] <= 1e-9
+    assert tight["max_du"] < 1e-6
+    assert tight["path"]["barrier_above_higher_end"] < 1e-12
+    with pytest.raises(SystemExit):
+        mod.main(["--events", "3", "--solvers", "auto-current:no_such_field=1", "auto"])

@@ -342,3 +342,35 @@ def test_auto_current_with_contacts_in_the_operator_reaches_the_same_minimum():
     _ends_where_auto_current_does(contact_window=1.0)
     with pytest.raises(ValueError, match="contact_window must be >= 0"):
         jc.RelaxOptions(contact_window=-1.0)
+
+
+def test_auto_current_refresh_every_caps_its_rounds_and_reaches_the_same_minimum(monkeypatch):
+    """refresh_every caps each round of auto-current's current-stiffness stages (the L-BFGS
+    runs between two rebuilds of the operator, those with current_memory pairs) at that many
+    iterations, and only those; with it the relaxations end where the default does (the same
+    wet-cell margins); a negative value is refused naming the option."""
+    from jaxcrack import lbfgs, solvers
+    from jaxcrack.relaxation import problem
+
+    seen = []
+
+    def recording(grad_fn, x0, gtol, maxiter, memory=lbfgs.MEMORY, **kw):
+        jax.debug.callback(lambda m: seen.append((memory, int(m))), jnp.asarray(maxiter))
+        return lbfgs.lbfgs_minimize(grad_fn, x0, gtol, maxiter, memory=memory, **kw)
+
+    monkeypatch.setattr(solvers, "lbfgs_minimize", recording)
+    u0, phi, p, prm = STATES[2]  # shear band: every stage runs
+    pb = problem(LAT, phi, p, prm)
+    x0 = full_to_free(LAT, u0)
+    opts = jc.RelaxOptions("auto-current", GTOL, MAXITER, auto_switch=40, current_memory=23)
+    solvers.solve(pb, x0, opts)
+    assert max(m for mem, m in seen if mem == 23) > 4, seen
+    seen.clear()
+    solvers.solve(pb, x0, opts.replace(refresh_every=4))
+    budgets = [m for mem, m in seen if mem == 23]
+    assert len(budgets) > 1 and max(budgets) <= 4, seen
+    monkeypatch.undo()
+    assert jc.RelaxOptions().refresh_every == 0
+    _ends_where_auto_current_does(refresh_every=5)
+    with pytest.raises(ValueError, match="refresh_every must be an integer >= 0"):
+        jc.RelaxOptions(refresh_every=-1)

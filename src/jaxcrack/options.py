@@ -92,6 +92,7 @@ _RELAX_COUNTS = (
     ("crawl_lowrank", 0),
     ("crawl_patience", 1),
     ("current_memory", 1),
+    ("refresh_every", 0),
 )
 
 
@@ -146,7 +147,16 @@ class RelaxOptions:
     it has just inside the band (``b tr U = 0.999``, deviator kept): the stiffness of a
     contact about to close. Only the operator changes, never the energy or gtol, so the
     relaxed state is a minimum of J~ as before. ``0`` (the default) is bitwise the code
-    without it (docs/benchmarks.md, "Contacts in the operator").
+    without it (docs/benchmarks.md, "Contacts in the operator"). Measured on 20 late 80x80
+    flips, 0.001 (only the contacts at the kink) paid best, and 1 lost on half of them
+    (docs/benchmarks.md, "Contacts in the operator, continued").
+    refresh_every: ``"auto-current"``'s first and last stages also rebuild their operator
+    after this many L-BFGS iterations since the last rebuild (``0``, the default: only where
+    the L-BFGS stalls or crawls, bitwise the code without it). Late in a run the steps can stay
+    long while max|grad| falls slowly, so the crawl rule never fires and the warm start's
+    operator serves a whole relaxation of thousands of iterations. Measured with 100, 250
+    and 500 on late 80x80 flips, it did not pay: more factorisations and more relaxations at
+    their budget (docs/benchmarks.md, "Contacts in the operator, continued").
     """
 
     solver: str = "auto"
@@ -162,6 +172,7 @@ class RelaxOptions:
     crawl_patience: int = 10
     current_memory: int = 50
     contact_window: float = 0.0
+    refresh_every: int = 0
 
     def __post_init__(self):
         if self.linear_solver not in LINEAR_SOLVERS:

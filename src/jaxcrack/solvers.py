@@ -170,7 +170,7 @@ def _descent_round(pb, x, f, gn, opts, hinv, maxiter, crawl, start=None, memory=
 
 
 def _current_descent(
-    pb, x0, opts, previous, maxiter, crawl=0, lowrank=0, patience=1, memory=MEMORY
+    pb, x0, opts, previous, maxiter, crawl=0, lowrank=0, patience=1, memory=MEMORY, every=0
 ):
     """L-BFGS whose initial inverse Hessian is the exact inverse of the current stiffness
     (DESIGN.md section 3: the operator that pays is the current one), built at the warm start
@@ -200,7 +200,10 @@ def _current_descent(
     (80x80, Fig. 2 parameters, flip 3952: the last round moved ``u`` and left J~ equal to 16
     digits), so one such round is not evidence of a minimum.
 
-    ``memory`` (static): the L-BFGS curvature pairs kept within a round."""
+    ``memory`` (static): the L-BFGS curvature pairs kept within a round.
+
+    ``every > 0`` (static) ends each round after at most ``every`` iterations, so the operator
+    is rebuilt at least that often (:attr:`~jaxcrack.options.RelaxOptions.refresh_every`)."""
     lat = pb.lattice
     if lowrank:
         k0 = hess_blocks(lat, pb.params, opts.contact_window)(x0)
@@ -226,8 +229,11 @@ def _current_descent(
         # not yet a reason to stop.
         start = cur[0] if patience > 1 else None
         hinv = operator(x if start is None else start, state)
+        budget = maxiter - it
+        if every:
+            budget = jnp.minimum(budget, every)
         x2, f2, gn2, progress, info, end = _descent_round(
-            pb, x, f, gn, opts, hinv, maxiter - it, crawl, start, memory
+            pb, x, f, gn, opts, hinv, budget, crawl, start, memory
         )
         cur = end if patience > 1 else ()
         it2 = it + info.iterations
@@ -441,6 +447,7 @@ def _auto_current_continue(pb, x0, opts, previous):
         opts.crawl_lowrank,
         opts.crawl_patience,
         opts.current_memory,
+        opts.refresh_every,
     )
 
 
@@ -459,6 +466,7 @@ def _auto_current_descent(pb, x0, opts, previous):
         opts.crawl_refresh,
         opts.crawl_lowrank,
         memory=opts.current_memory,
+        every=opts.refresh_every,
     )
 
 
