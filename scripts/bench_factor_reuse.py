@@ -51,15 +51,14 @@ from jaxcrack.mechanics import free_to_full, full_to_free  # noqa: E402
 from jaxcrack.relaxation import problem  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_late import CASES, COUNTS, counting, factor_cost  # noqa: E402  (the harness's)
+from bench_late import CASES, COUNTS, counting, factor_cost, runner_for  # noqa: E402  (the harness's)
 
 
 def profile_run(lat, gamma, prm, ro, dry):
     """One ``auto-current`` run step by step: per-step wall, counters and the events."""
     undo = counting()
     try:
-        opts = jc.RunOptions(stop_dry_fraction=dry, solver=ro.solver, gtol=ro.gtol)
-        runner = jc.Runner(lat, gamma, prm, options=opts, relax_options=ro)
+        runner = runner_for(lat, gamma, prm, ro, stop_dry_fraction=dry)
         start = runner.state
         steps = []
         t0 = time.perf_counter()

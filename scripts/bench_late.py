@@ -188,6 +188,13 @@ def relax_options(spec: str) -> jc.RelaxOptions:
     return jc.RelaxOptions(name, **kw)
 
 
+def runner_for(lat, gamma, prm, ro: jc.RelaxOptions, **run_options) -> jc.Runner:
+    """A single-lane :class:`jaxcrack.Runner` relaxing with ``ro``: the run options take its
+    solver, gtol and maxiter (the Runner requires them to agree), plus ``run_options``."""
+    opts = jc.RunOptions(solver=ro.solver, gtol=ro.gtol, maxiter=ro.maxiter, **run_options)
+    return jc.Runner(lat, gamma, prm, options=opts, relax_options=ro)
+
+
 def run_one(case, spec, n, dry, seed, cache: Path, count=False):
     """One run; with ``count`` what every event executed (:data:`COUNTS`, :func:`counting`) is
     recorded too, and the run is cached apart."""
@@ -213,9 +220,7 @@ def _run(case, spec, n, dry, seed, count):
     lat = jc.TriangularLattice(n, n)
     prm = jc.Params(**CASES[case])
     gamma = jc.random_gamma(seed, lat, prm.dgamma)
-    ro = relax_options(spec)
-    opts = jc.RunOptions(stop_dry_fraction=dry, solver=ro.solver, gtol=ro.gtol, maxiter=ro.maxiter)
-    runner = jc.Runner(lat, gamma, prm, options=opts, relax_options=ro)
+    runner = runner_for(lat, gamma, prm, relax_options(spec), stop_dry_fraction=dry)
     # The wall time of each step (one flip, with its pressure search) is the cost that
     # counts: a factorisation, a block solve or a host Newton direction costs time that the
     # gradient count does not show.

@@ -44,15 +44,13 @@ from jaxcrack.mechanics import free_to_full, full_to_free, mechanical_energy  # 
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_lanes import machine, same_flips, serial  # noqa: E402
-from bench_late import CASES, relax_options  # noqa: E402
+from bench_late import CASES, relax_options, runner_for  # noqa: E402
 
 
 def run_to(lat, gamma, prm, spec, k):
     """The run's state after flips 0..k-1, and the cell and grid index of its flip k, with the
     relaxation options ``spec`` (``solver[:field=value...]``, as in bench_late.py)."""
-    ro = relax_options(spec)
-    opts = jc.RunOptions(max_events=k + 1, solver=ro.solver, gtol=ro.gtol, maxiter=ro.maxiter)
-    r = jc.Runner(lat, gamma, prm, options=opts, relax_options=ro)
+    r = runner_for(lat, gamma, prm, relax_options(spec), max_events=k + 1)
     while r.n_events(0) < k:
         r.step()
     state = r.state
@@ -140,7 +138,7 @@ def solvers_mode(a, lat, prm):
 def tightened(lat, prm, gamma, phi, p, tools, states) -> dict:
     """Each state relaxed further by Newton to ``max|grad| <= 1e-12``: whether they then meet
     (one minimum reached from two sides of a flat valley) or stay apart (two minima), and which
-    interface cell each would flip next (the largest margin ``p (1 + tr U) - gamma``)."""
+    wet interface cell has the largest margin ``p (1 + tr U) - gamma`` in it)."""
     wet_if = np.asarray(interface_masks(lat, phi)[0])
     out, xs = {}, []
     for name, u in states.items():

@@ -188,29 +188,45 @@ def test_auto_current_with_lowrank_rebuilds_reaches_the_same_minimum():
     _ends_where_auto_current_does(crawl_lowrank=24)
 
 
+def _shear_band_problem():
+    """The shear-band contract state, where every stage of auto and auto-current runs: its
+    Problem and its free-dof start."""
+    from jaxcrack.relaxation import problem
+
+    u0, phi, p, prm = STATES[2]
+    return problem(LAT, phi, p, prm), full_to_free(LAT, u0)
+
+
+def _record_lbfgs_calls(monkeypatch):
+    """Wrap the solvers' L-BFGS so that every executed call appends ``(memory, maxiter)`` to
+    the returned list (maxiter may be traced, so it is read at run time)."""
+    from jaxcrack import lbfgs, solvers
+
+    seen = []
+
+    def recording(grad_fn, x0, gtol, maxiter, memory=lbfgs.MEMORY, **kw):
+        jax.debug.callback(lambda m: seen.append((memory, int(m))), jnp.asarray(maxiter))
+        return lbfgs.lbfgs_minimize(grad_fn, x0, gtol, maxiter, memory=memory, **kw)
+
+    monkeypatch.setattr(solvers, "lbfgs_minimize", recording)
+    return seen
+
+
 def test_auto_current_memory_reaches_its_stages_and_the_same_minimum(monkeypatch):
     """current_memory is the L-BFGS memory of auto-current's current-stiffness stages, and
     only of those (every L-BFGS that auto runs keeps lbfgs.MEMORY); with the old memory (10)
     the relaxations end where the default (50) does: the same wet-cell margins."""
     from jaxcrack import lbfgs, solvers
-    from jaxcrack.relaxation import problem
 
-    seen = []
-
-    def recording(*args, memory=lbfgs.MEMORY, **kw):
-        seen.append(memory)
-        return lbfgs.lbfgs_minimize(*args, memory=memory, **kw)
-
-    monkeypatch.setattr(solvers, "lbfgs_minimize", recording)
-    u0, phi, p, prm = STATES[2]  # shear band: every stage runs
-    pb = problem(LAT, phi, p, prm)
-    x0 = full_to_free(LAT, u0)
+    seen = _record_lbfgs_calls(monkeypatch)
+    pb, x0 = _shear_band_problem()
     opts = jc.RelaxOptions("auto-current", GTOL, MAXITER, auto_switch=3, current_memory=23)
     solvers.solve(pb, x0, opts)
-    assert 23 in seen and set(seen) <= {23, lbfgs.MEMORY}, seen
+    memories = {mem for mem, _ in seen}
+    assert 23 in memories and memories <= {23, lbfgs.MEMORY}, seen
     seen.clear()
     solvers.solve(pb, x0, opts.replace(solver="auto"))
-    assert seen and set(seen) == {lbfgs.MEMORY}, seen
+    assert seen and {mem for mem, _ in seen} == {lbfgs.MEMORY}, seen
     monkeypatch.undo()
     # The default is 50 (session 16); 10, the memory before, ends at the same minimum.
     assert jc.RelaxOptions().current_memory == 50
@@ -349,19 +365,10 @@ def test_auto_current_refresh_every_caps_its_rounds_and_reaches_the_same_minimum
     runs between two rebuilds of the operator, those with current_memory pairs) at that many
     iterations, and only those; with it the relaxations end where the default does (the same
     wet-cell margins); a negative value is refused naming the option."""
-    from jaxcrack import lbfgs, solvers
-    from jaxcrack.relaxation import problem
+    from jaxcrack import solvers
 
-    seen = []
-
-    def recording(grad_fn, x0, gtol, maxiter, memory=lbfgs.MEMORY, **kw):
-        jax.debug.callback(lambda m: seen.append((memory, int(m))), jnp.asarray(maxiter))
-        return lbfgs.lbfgs_minimize(grad_fn, x0, gtol, maxiter, memory=memory, **kw)
-
-    monkeypatch.setattr(solvers, "lbfgs_minimize", recording)
-    u0, phi, p, prm = STATES[2]  # shear band: every stage runs
-    pb = problem(LAT, phi, p, prm)
-    x0 = full_to_free(LAT, u0)
+    seen = _record_lbfgs_calls(monkeypatch)
+    pb, x0 = _shear_band_problem()
     opts = jc.RelaxOptions("auto-current", GTOL, MAXITER, auto_switch=40, current_memory=23)
     solvers.solve(pb, x0, opts)
     assert max(m for mem, m in seen if mem == 23) > 4, seen
