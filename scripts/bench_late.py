@@ -250,6 +250,9 @@ def _run(case, spec, n, dry, seed, count):
         converged=ev.converged & ev.p_steps_converged,
         margin=ev.margin,
         dry_fraction=ob.dry_fraction,
+        X_max=ob.X_max,
+        X_0=ob.X_0,
+        X_1=ob.X_1,
         wall_s=np.asarray(wall),
         event_wall_s=np.asarray(event_wall),
         stop_reason=np.asarray(res.stop_reason),
@@ -319,6 +322,167 @@ def bands(r, grad_s=None, fc=None):
                     if f"event_{k}" in r:
                         b[k] = float(r[f"event_{k}"][sel].sum())
     return out
+
+
+DRY_LEVELS = (0.1, 0.2, 0.3)
+
+
+def run_statistics(r, prm: jc.Params) -> dict:
+    """What a physicist reads off one run, for the seed ensemble: the scaled pressure
+    ``(p - 1)/dgamma`` of the first flip that brings the dry fraction to each of
+    :data:`DRY_LEVELS`, the final ``X_max``, ``X_0`` and roughness ``Delta X``, and the exponent
+    ``alpha'`` of ``Delta X ~ X_0^alpha'`` fitted on the run's events with ``X_0 < 1`` (Fig. 6;
+    ``nan`` where fewer than two events qualify). Needs the per-event observables, which
+    runs cached before they were stored lack (then ``{}``)."""
+    if "X_0" not in r:
+        return {}
+    pp = (r["p_index"] * float(prm.dp) - 1.0) / float(prm.dgamma)
+    out = {}
+    for level in DRY_LEVELS:
+        hit = np.nonzero(r["dry_fraction"] >= level - 1e-12)[0]
+        out[f"p_scaled_at_dry_{level:g}"] = float(pp[hit[0]]) if hit.size else float("nan")
+    dx = np.asarray(jc.observables.delta_x(r["X_0"], r["X_1"]))
+    out.update(X_max=float(r["X_max"][-1]), X_0=float(r["X_0"][-1]), delta_X=float(dx[-1]))
+    try:
+        out["alpha_prime"] = jc.observables.alpha_prime(r["X_0"], dx)[0]
+    except ValueError:
+        out["alpha_prime"] = float("nan")
+    return out
+
+
+def ensemble(rows_by_seed: dict, solvers: list) -> dict:
+    """Seed-ensemble summary of one case: per spec, the mean and standard deviation over the
+    seeds of each :func:`run_statistics` entry; for every spec after the reference, the mean
+    paired difference (spec - reference, seed by seed) with its standard error, the seeds whose
+    flips equal the reference's and the events where the others part, and the wall-time ratio
+    (reference / spec: > 1 means the spec is faster) as the median over seeds and as the ratio
+    of sums. A solver that changes which nearby minimum a relaxation reaches may part from the
+    reference run; the physics is unchanged if the paired differences are within the
+    seed-to-seed scatter, and the parted runs that end in the reference's dry set at its
+    pressure (``rejoined_seeds``) have reordered flips, not changed the outcome. Wall times
+    are after each run's first step (which compiles)."""
+    seeds = sorted(rows_by_seed)
+    ref = solvers[0]
+    out = {"seeds": seeds, "reference": ref, "specs": {}}
+    for s in solvers:
+        stats = [rows_by_seed[k][s]["statistics"] for k in seeds]
+        keys = sorted(stats[0]) if stats and stats[0] else []
+        row = {
+            "mean": {k: float(np.nanmean([st[k] for st in stats])) for k in keys},
+            "std": {k: float(np.nanstd([st[k] for st in stats], ddof=1)) for k in keys}
+            if len(seeds) > 1
+            else {},
+            "nonconverged": int(sum(rows_by_seed[k][s]["nonconverged"] for k in seeds)),
+            "wall_s": float(sum(rows_by_seed[k][s]["wall_s"] for k in seeds)),
+            "wall_after_first_s": float(
+                sum(rows_by_seed[k][s]["wall_after_first_s"] for k in seeds)
+            ),
+        }
+        if s != ref:
+            diffs = {
+                k: np.array(
+                    [
+                        st[k] - rows_by_seed[q][ref]["statistics"][k]
+                        for q, st in zip(seeds, stats, strict=True)
+                    ]
+                )
+                for k in keys
+            }
+            row["paired_diff_mean"] = {k: float(np.nanmean(d)) for k, d in diffs.items()}
+            row["paired_diff_stderr"] = {
+                k: float(np.nanstd(d, ddof=1) / np.sqrt(np.isfinite(d).sum()))
+                for k, d in diffs.items()
+                if np.isfinite(d).sum() > 1
+            }
+            same = [k for k in seeds if rows_by_seed[k][s]["same_flips_as_reference"]]
+            row["same_flips_seeds"] = same
+            row["parting_events"] = {
+                str(k): rows_by_seed[k][s]["first_differing_event"] for k in seeds if k not in same
+            }
+            # Parted runs whose final dry set and grid pressure equal the reference's.
+            row["rejoined_seeds"] = [
+                k
+                for k in seeds
+                if k not in same
+                and rows_by_seed[k][s].get("final_cells_differing") == 0
+                and rows_by_seed[k][s].get("final_p_index_diff") == 0
+            ]
+            w = "wall_after_first_s"
+            ratios = [rows_by_seed[k][ref][w] / rows_by_seed[k][s][w] for k in seeds]
+            row["wall_ratio_median"] = float(np.median(ratios))
+            row["wall_ratio_of_sums"] = out["specs"][ref][w] / row[w]
+            evals = [
+                rows_by_seed[k][ref]["total_grad_evals"] / rows_by_seed[k][s]["total_grad_evals"]
+                for k in seeds
+            ]
+            row["grad_evals_ratio_median"] = float(np.median(evals))
+        out["specs"][s] = row
+    return out
+
+
+def compare(runs: dict, solvers: list, fc: dict, prm: jc.Params) -> dict:
+    """One seed's rows: for each spec its run's totals, cost by dry-fraction band, whether its
+    flips equal the reference's (the first spec) and where they part, and its
+    :func:`run_statistics`."""
+    grad_s = fc["value_and_grad_in_loop_us"] * 1e-6
+    ref = runs[solvers[0]]
+    rows = {}
+    for s, r in runs.items():
+        k = min(len(ref["cell"]), len(r["cell"]))
+        same = (ref["cell"][:k] == r["cell"][:k]) & (ref["p_index"][:k] == r["p_index"][:k])
+        if same.all():
+            first_diff = None if len(ref["cell"]) == len(r["cell"]) else k
+        else:
+            first_diff = int(np.argmin(same))
+        common = k if first_diff is None else first_diff
+        margin_diff = (
+            float(np.max(np.abs(ref["margin"][:common] - r["margin"][:common]))) if common else 0.0
+        )
+        rows[s] = dict(
+            events=int(len(r["cell"])),
+            wall_s=float(r["wall_s"]),
+            # Without the first step (pressure search and flip), which compiles the step.
+            wall_after_first_s=float(r["wall_s"] - r["event_wall_s"][0])
+            if r["event_wall_s"].size
+            else 0.0,
+            pid=int(r["pid"]) if "pid" in r else None,
+            stop_reason=str(r["stop_reason"]),
+            nonconverged=int((~r["converged"]).sum()),
+            total_grad_evals=int(r["grad_evals"].sum() + r["p_step_grad_evals"].sum()),
+            flip_grad_evals=int(r["grad_evals"].sum()),
+            p_step_grad_evals=int(r["p_step_grad_evals"].sum()),
+            flip_iterations=int(r["iterations"].sum()),
+            same_flips_as_reference=first_diff is None,
+            first_differing_event=first_diff,
+            max_margin_diff_common=margin_diff,
+            # Where runs part, whether they come together again: the cells whose final state
+            # differs from the reference's and the final grid pressures' difference.
+            final_cells_differing=int(np.sum(np.asarray(ref["phi"]) != np.asarray(r["phi"]))),
+            final_p_index_diff=int(r["p_index"][-1] - ref["p_index"][-1]) if k else 0,
+            bands=bands(r, grad_s, fc),
+            statistics=run_statistics(r, prm),
+        )
+        cost = counted_cost(r, fc)
+        if cost is not None:
+            rows[s].update(
+                {k: float(r[f"event_{k}"].sum()) for k in COUNTS if f"event_{k}" in r},
+                counted_cost_grads=float(cost.sum()),
+            )
+    return rows
+
+
+def seed_list(text: str) -> list:
+    """``"0-7"`` or ``"0,3,5"`` (or a mix) -> sorted unique seeds; bad input exits naming it."""
+    seeds = set()
+    try:
+        for part in text.split(","):
+            lo, _, hi = part.partition("-")
+            seeds.update(range(int(lo), int(hi or lo) + 1))
+    except ValueError:
+        raise SystemExit(f"--seeds {text!r}: expected seeds like 0-7 or 0,3,5") from None
+    if not seeds or min(seeds) < 0:
+        raise SystemExit(f"--seeds {text!r}: expected non-negative seeds like 0-7 or 0,3,5")
+    return sorted(seeds)
 
 
 def factor_cost(n, case, rounds=20):
@@ -465,6 +629,12 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=32)
     ap.add_argument("--dry", type=float, default=0.3)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--seeds",
+        default=None,
+        help="a seed ensemble instead of --seed (0-7 or 0,3,5): every spec runs every seed, "
+        "and the JSON adds each seed's rows and the ensemble's statistics (paired differences)",
+    )
     ap.add_argument("--cache", default="scripts/.cache/bench_late")
     ap.add_argument("--out", default="docs/benchmarks/late_stage.json")
     ap.add_argument(
@@ -478,60 +648,36 @@ def main(argv=None):
     solvers = [x for s in args.solvers for x in s.split(",")]
     for s in solvers:
         relax_options(s)  # a bad spec fails before any run
-    summary = dict(n=args.n, dry=args.dry, seed=args.seed, cases={})
+    seeds = seed_list(args.seeds) if args.seeds is not None else [args.seed]
+    summary = dict(n=args.n, dry=args.dry, seed=seeds[0], cases={})
+    if len(seeds) > 1:
+        summary["seeds"] = seeds
     for case in args.cases.split(","):
-        runs = {}
-        for s in solvers:
-            print(f"[{case}] {s} ...", flush=True)
-            runs[s] = run_one(case, s, args.n, args.dry, args.seed, cache, args.count_ops)
-            r = runs[s]
-            print(
-                f"[{case}] {s}: {len(r['cell'])} events, {float(r['wall_s']):.1f} s, "
-                f"nonconverged {int((~r['converged']).sum())}",
-                flush=True,
-            )
-        fc = factor_cost(args.n, case)
-        grad_s = fc["value_and_grad_in_loop_us"] * 1e-6
-        ref = runs[solvers[0]]
-        rows = {}
-        for s, r in runs.items():
-            k = min(len(ref["cell"]), len(r["cell"]))
-            same = (ref["cell"][:k] == r["cell"][:k]) & (ref["p_index"][:k] == r["p_index"][:k])
-            if same.all():
-                first_diff = None if len(ref["cell"]) == len(r["cell"]) else k
-            else:
-                first_diff = int(np.argmin(same))
-            common = k if first_diff is None else first_diff
-            margin_diff = (
-                float(np.max(np.abs(ref["margin"][:common] - r["margin"][:common])))
-                if common
-                else 0.0
-            )
-            rows[s] = dict(
-                events=int(len(r["cell"])),
-                wall_s=float(r["wall_s"]),
-                pid=int(r["pid"]) if "pid" in r else None,
-                stop_reason=str(r["stop_reason"]),
-                nonconverged=int((~r["converged"]).sum()),
-                total_grad_evals=int(r["grad_evals"].sum() + r["p_step_grad_evals"].sum()),
-                flip_grad_evals=int(r["grad_evals"].sum()),
-                p_step_grad_evals=int(r["p_step_grad_evals"].sum()),
-                flip_iterations=int(r["iterations"].sum()),
-                same_flips_as_reference=first_diff is None,
-                first_differing_event=first_diff,
-                max_margin_diff_common=margin_diff,
-                bands=bands(r, grad_s, fc),
-            )
-            cost = counted_cost(r, fc)
-            if cost is not None:
-                rows[s].update(
-                    {k: float(r[f"event_{k}"].sum()) for k in COUNTS if f"event_{k}" in r},
-                    counted_cost_grads=float(cost.sum()),
+        fc = None
+        by_seed = {}
+        for seed in seeds:
+            runs = {}
+            for s in solvers:
+                print(f"[{case} seed {seed}] {s} ...", flush=True)
+                runs[s] = run_one(case, s, args.n, args.dry, seed, cache, args.count_ops)
+                r = runs[s]
+                print(
+                    f"[{case} seed {seed}] {s}: {len(r['cell'])} events, "
+                    f"{float(r['wall_s']):.1f} s, nonconverged {int((~r['converged']).sum())}",
+                    flush=True,
                 )
-            print(f"[{case}] {s}: {json.dumps(rows[s], indent=None)}", flush=True)
-        summary["cases"][case] = dict(params=CASES[case], runs=rows)
+            if fc is None:
+                fc = factor_cost(args.n, case)
+            by_seed[seed] = compare(runs, solvers, fc, jc.Params(**CASES[case]))
+            for s, row in by_seed[seed].items():
+                print(f"[{case} seed {seed}] {s}: {json.dumps(row, indent=None)}", flush=True)
+        summary["cases"][case] = dict(params=CASES[case], runs=by_seed[seeds[0]])
+        if len(seeds) > 1:
+            summary["cases"][case]["seeds"] = {str(k): v for k, v in by_seed.items()}
+            summary["cases"][case]["ensemble"] = ens = ensemble(by_seed, solvers)
+            print(f"[{case}] ensemble: {json.dumps(ens, indent=None)}", flush=True)
         summary["cases"][case]["factorization"] = fc
-        print(f"[{case}] factorisation: {summary['cases'][case]['factorization']}", flush=True)
+        print(f"[{case}] factorisation: {fc}", flush=True)
     summary["machine"] = dict(loadavg=list(os.getloadavg()), pid=os.getpid())
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

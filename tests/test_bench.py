@@ -202,11 +202,23 @@ def test_bench_lanes_and_p_search_scripts(tmp_path):
     # equivalents (wall time per event over the in-loop time of one gradient evaluation) and,
     # with --count-ops, the counted cost: plbfgs applies its FFT preconditioner at least once
     # per iteration, so the counts can not be empty, and the cost is at least the evaluations.
+    # With two seeds it also summarises the ensemble: the same runs give paired differences of
+    # zero in every statistic, and each seed's rows are kept.
     out = tmp_path / "late.json"
     late = ["--n", "6", "--dry", "0.2", "--cache", str(tmp_path / "late"), "--out", str(out)]
     specs = ["--solvers", "plbfgs", "plbfgs:descent_line_search=true", "--count-ops"]
-    load("bench_late").main(late + specs)
+    load("bench_late").main(late + specs + ["--seeds", "0-1"])
     for case in json.loads(out.read_text())["cases"].values():
+        assert sorted(case["seeds"]) == ["0", "1"]
+        assert json.dumps(case["runs"]) == json.dumps(case["seeds"]["0"])
+        ens = case["ensemble"]["specs"]["plbfgs:descent_line_search=true"]
+        assert ens["same_flips_seeds"] == [0, 1] and not ens["parting_events"], ens
+        assert ens["rejoined_seeds"] == [] and case["runs"]["plbfgs"]["final_cells_differing"] == 0
+        stats = case["seeds"]["1"]["plbfgs"]["statistics"]
+        assert {"alpha_prime", "X_max", "p_scaled_at_dry_0.1"} <= set(stats), stats
+        assert set(ens["paired_diff_mean"]) == set(stats)
+        assert all(v == 0 for v in ens["paired_diff_mean"].values() if v == v), ens
+        assert ens["wall_ratio_median"] > 0 and ens["grad_evals_ratio_median"] == 1.0, ens
         fc = case["factorization"]
         assert min(fc[k] for k in ("value_and_grad_in_loop_us", "two_loop_in_loop_us")) > 0
         assert (
