@@ -156,7 +156,7 @@ def test_no_retrace_when_cells_flip():
     lat = jc.TriangularLattice(6, 6)
     prm = jc.Params(1e4, 1e3, 1e-3)
     jc.simulate(lat, jc.random_gamma(0, lat, 1e-3), prm, max_events=6, progress=False)
-    opts = jc.RelaxOptions("auto", jc.relax.__kwdefaults__["gtol"], None)
+    opts = jc.RelaxOptions(jc.DEFAULT_SOLVER, jc.relax.__kwdefaults__["gtol"], None)
     stepped = step.compiled_advance(lat, opts, False, 1)  # one device, no shards
     assert stepped._cache_size() == 1
     jc.simulate(

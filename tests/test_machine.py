@@ -44,8 +44,9 @@ def test_machine_lanes_make_the_flips_of_single_runs(K, G, dgamma, p_search, tra
     prm = jc.Params(K, G, dgamma)
     B = 4
     gammas = jnp.stack([jc.random_gamma(s, lat, dgamma) for s in range(runs)])
-    # Lanes stop on different conditions and at different events: each on its own.
-    opts = jc.RunOptions(stop_depth=0.6, max_events=20, p_search=p_search)
+    # Lanes stop on different conditions and at different events: each on its own. "auto"
+    # has an L-BFGS first stage, which the machine runs trip by trip.
+    opts = jc.RunOptions(stop_depth=0.6, max_events=20, p_search=p_search, solver="auto")
     r = jc.Runner(lat, gammas, prm, options=opts, batched=True, machine=transitions, slots=B)
     calls = 0
     while not r.finished:
@@ -75,8 +76,8 @@ def test_machine_runs_the_later_stages_of_auto():
     lat = jc.TriangularLattice(6, 6)
     prm = jc.Params(1e4, 1e3, 1e-2)
     gammas = jnp.stack([jc.random_gamma(s, lat, 1e-2) for s in range(2)])
-    ro = jc.RelaxOptions(auto_switch=3)
-    opts = jc.RunOptions(max_events=6)
+    ro = jc.RelaxOptions("auto", auto_switch=3)
+    opts = jc.RunOptions(max_events=6, solver="auto")
     r = jc.Runner(lat, gammas, prm, options=opts, batched=True, machine=True, relax_options=ro)
     while not r.finished:
         r.step()

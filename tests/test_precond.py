@@ -108,7 +108,7 @@ def test_default_solver_reaches_plain_lbfgs_flip_sequence():
         prm = jc.Params(K, G, 1e-3)
         a = jc.simulate(lat, gamma, prm, max_events=20, progress=False)
         b = jc.simulate(lat, gamma, prm, max_events=20, solver="lbfgs", progress=False)
-        assert a.solver == "auto" and a.all_converged and b.all_converged
+        assert a.solver == jc.DEFAULT_SOLVER and a.all_converged and b.all_converged
         assert a.events.cell.tolist() == b.events.cell.tolist()
         assert a.events.p_index.tolist() == b.events.p_index.tolist()
         assert np.allclose(a.events.margin, b.events.margin, rtol=0, atol=1e-8)

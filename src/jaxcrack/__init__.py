@@ -19,6 +19,7 @@ from .mechanics import energy, margins, mechanical_energy, strain, volumetric_st
 from .observables import alpha_prime, c_of_L, delta_x, depth_moments
 from .options import (
     DEFAULT_GTOL,
+    DEFAULT_SOLVER,
     LINEAR_SOLVERS,
     P_SEARCHES,
     SOLVERS,
@@ -54,6 +55,7 @@ __all__ = [
     "LINEAR_SOLVERS",
     "P_SEARCHES",
     "DEFAULT_GTOL",
+    "DEFAULT_SOLVER",
     "simulate",
     "simulate_batch",
     "Runner",

@@ -49,7 +49,7 @@ import numpy as np
 from . import analytic
 from ._checks import check_positive, check_range, require_x64
 from .observation import Observation
-from .options import SOLVERS, RelaxOptions
+from .options import DEFAULT_SOLVER, SOLVERS, RelaxOptions
 from .sensitivity import SENSITIVITY_GTOL
 from .teacher_forcing import ReplayModel
 
@@ -231,7 +231,7 @@ def fit(
     fit_dgamma: bool = False,
     dgamma0: float | None = None,
     n_events: int | None = None,
-    solver: str = "auto",
+    solver: str = DEFAULT_SOLVER,
     gtol: float = SENSITIVITY_GTOL,
     maxiter: int | None = None,
     max_iter: int = 30,
@@ -328,7 +328,7 @@ def residuals(
     theta,
     *,
     fit_dgamma: bool = False,
-    solver: str = "auto",
+    solver: str = DEFAULT_SOLVER,
     gtol: float = SENSITIVITY_GTOL,
     maxiter: int | None = None,
     chunk: int = 8,

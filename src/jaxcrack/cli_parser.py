@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 
 from .config import CADENCE_KEYS, CHOICES, NONE, OPTIONAL, RUN_KEYS
+from .options import DEFAULT_SOLVER
 
 __all__ = [
     "PROG",
@@ -232,7 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--ny", type=int, default=24, help="[24]")
     d.add_argument("--seed", type=int, default=0, help="[0]")
     d.add_argument("--max-events", type=int, default=2000, help="[2000]")
-    d.add_argument("--solver", default="auto", help="relaxation solver [auto]")
+    d.add_argument("--solver", default=DEFAULT_SOLVER, help=f"relaxation solver [{DEFAULT_SOLVER}]")
     d.add_argument("--formats", default="png,pdf", help="[png,pdf]")
     d.add_argument("--movie", action="store_true", help="also an animated GIF of the snapshots")
     add_output_options(d)
@@ -264,7 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--profile", type=int, default=7, help="misfit profile on an N x N grid, 0 for none [7]"
     )
     c.add_argument("--max-iter", type=int, default=30, help="Levenberg-Marquardt iterations [30]")
-    c.add_argument("--solver", default="auto", help="relaxation solver [auto]")
+    c.add_argument("--solver", default=DEFAULT_SOLVER, help=f"relaxation solver [{DEFAULT_SOLVER}]")
     c.add_argument("--formats", default="png,pdf", help="figure formats [png,pdf]")
     c.add_argument("--no-figure", action="store_true", help="write calibration.json only")
     c.add_argument("--json", action="store_true", help="print the record as JSON")

@@ -22,6 +22,7 @@ from ._checks import check_positive, check_range
 
 __all__ = [
     "SOLVERS",
+    "DEFAULT_SOLVER",
     "LINEAR_SOLVERS",
     "P_SEARCHES",
     "OMITTED_AT_DEFAULT",
@@ -62,6 +63,12 @@ SOLVERS = (
     "jaxopt-ncg",
     "optax-lbfgs",
 )
+# The solver of every relaxation unless one is named. "auto-current" since session 25: on
+# 8 seeds of each 32x32 case of issue 11, run to a dry fraction of 0.3, it was faster than
+# "auto" in every dry-fraction band and left fewer relaxations unconverged, and the runs'
+# statistics agreed (docs/benchmarks.md, "The default solver"). Runs and run directories
+# record their solver, so those made with "auto" keep it when resumed.
+DEFAULT_SOLVER = "auto-current"
 # max_n |dJ~/du_n| at which a relaxation has converged; docs/convergence.md justifies 1e-9.
 DEFAULT_GTOL = 1e-9
 DEFAULT_MAXITER = 20000
@@ -100,10 +107,11 @@ _RELAX_COUNTS = (
 class RelaxOptions:
     """How one relaxation (procedure P1) is solved.
 
-    solver: one of :data:`SOLVERS`. gtol: stop when ``max_n |dJ~/du_n| <= gtol`` (an absolute
-    force per vertex, units ``v_w p_gamma`` per cell edge). maxiter: iteration cap (``None``:
-    :data:`DEFAULT_MAXITER`). auto_switch: L-BFGS iterations of ``auto``'s first stage before it
-    hands over to Newton. descent_line_search: the in-house L-BFGS line search also tests the
+    solver: one of :data:`SOLVERS` (default :data:`DEFAULT_SOLVER`). gtol: stop when
+    ``max_n |dJ~/du_n| <= gtol`` (an absolute force per vertex, units ``v_w p_gamma`` per cell
+    edge). maxiter: iteration cap (``None``: :data:`DEFAULT_MAXITER`). auto_switch: L-BFGS
+    iterations of the first stage of ``auto`` and ``auto-current`` before it hands over to
+    Newton. descent_line_search: the in-house L-BFGS line search also tests the
     energy decrease (Armijo); ``False`` restores the derivative-only search (scripts/
     s3_diagnosis.py compares them). armijo_ftol: the Armijo slack relative to ``1 + |J~|``,
     about 1000x the rounding error of ``J~`` at 40x40. stiffness_ridge: the ridge of every
@@ -159,7 +167,7 @@ class RelaxOptions:
     their budget (docs/benchmarks.md, "Contacts in the operator, continued").
     """
 
-    solver: str = "auto"
+    solver: str = DEFAULT_SOLVER
     gtol: float = DEFAULT_GTOL
     maxiter: int | None = None
     auto_switch: int = 1000
@@ -238,7 +246,7 @@ class RunOptions:
     stop_dry_fraction: float | None = None
     max_events: int | None = None
     p_max: float | None = None
-    solver: str = "auto"
+    solver: str = DEFAULT_SOLVER
     gtol: float = DEFAULT_GTOL
     maxiter: int | None = None
     snapshot_every: int | None = None

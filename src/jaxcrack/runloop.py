@@ -53,6 +53,7 @@ from .files import (
 )
 from .options import (
     DEFAULT_GTOL,
+    DEFAULT_SOLVER,
     RelaxOptions,
     RunOptions,
     current_options,
@@ -176,7 +177,7 @@ def simulate_to_dir(
     stop_dry_fraction=None,
     max_events=None,
     p_max=None,
-    solver="auto",
+    solver=DEFAULT_SOLVER,
     gtol=DEFAULT_GTOL,
     maxiter=None,
     snapshot_every=None,

@@ -76,7 +76,7 @@ from .implicit import (
 )
 from .lattice import TriangularLattice
 from .mechanics import energy, free_to_full, full_to_free, volumetric_strain
-from .options import RelaxOptions
+from .options import DEFAULT_SOLVER, RelaxOptions
 from .params import Params
 from .relaxation import relax_free
 
@@ -136,7 +136,7 @@ def relaxed_state(
     p,
     params: Params,
     *,
-    solver: str = "auto",
+    solver: str = DEFAULT_SOLVER,
     gtol: float = SENSITIVITY_GTOL,
     maxiter: int | None = None,
     ridge: float = 0.0,
@@ -209,7 +209,7 @@ def relaxed_energy(
     gamma,
     params: Params,
     *,
-    solver: str = "auto",
+    solver: str = DEFAULT_SOLVER,
     gtol: float = SENSITIVITY_GTOL,
     maxiter: int | None = None,
     return_state: bool = False,
@@ -454,7 +454,7 @@ def next_event_pressure(
     gamma,
     params: Params,
     *,
-    solver: str = "auto",
+    solver: str = DEFAULT_SOLVER,
     gtol: float = SENSITIVITY_GTOL,
     maxiter: int | None = None,
     ptol: float = 1e-13,

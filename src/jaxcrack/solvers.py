@@ -10,16 +10,18 @@
 - ``"plbfgs-strip"``: the same with the operator homogenised over each strip from the per-cell
   Hessians of the warm start, so it follows a growing dry region; ``"plbfgs-restart"`` rebuilds
   that operator every 300 iterations.
-- ``"auto-current"``: ``"auto"`` whose first stage is L-BFGS preconditioned by the exact
-  inverse of the current stiffness (the PSD-projected element Hessians of the warm start,
-  :mod:`jaxcrack.blockchol`), see :func:`auto_current`.
+- ``"auto-current"`` (the default, :data:`~jaxcrack.options.DEFAULT_SOLVER`): ``"auto"``
+  whose first stage is L-BFGS preconditioned by the exact inverse of the current stiffness (the
+  PSD-projected element Hessians of the warm start, :mod:`jaxcrack.blockchol`), see
+  :func:`auto_current`.
 - ``"newton"``: projected Newton with direct solves (``RelaxOptions.linear_solver``: the
   block-tridiagonal Cholesky in pure JAX, or SciPy's sparse LU on the host); ``"newton-tr"``:
   trust-region Newton-Krylov (:mod:`jaxcrack.newton`).
 - ``"jaxopt-lbfgs"``, ``"jaxopt-ncg"``, ``"optax-lbfgs"``: library minimisers
   (:mod:`jaxcrack.adapters`).
-- ``"auto"`` (the default): a composition of stages, descent first and Newton near the minimum
-  (DESIGN.md section 3), built with :func:`fallback` -- see :func:`auto`.
+- ``"auto"`` (the default until session 25): a composition of stages, descent first and
+  Newton near the minimum (DESIGN.md section 3), built with :func:`fallback` -- see
+  :func:`auto`.
 
 A *stage* is ``stage(problem, x, options, previous) -> (x, RelaxInfo)``, where ``previous`` is
 the :class:`RelaxInfo` of the stage before it (its budget may depend on it). Every solver reads
@@ -245,10 +247,19 @@ def _current_descent(
             state = lax.cond(more, lambda s: _refresh_lowrank(pb, at, opts, s), lambda s: s, state)
         return x2, f2, it2, nge + info.grad_evals + value_evals, gn2, stale, state, cur
 
-    # With crawl, each round's progress test evaluates J~ once more (counted as an evaluation).
+    # With crawl, each round's progress test evaluates J~ once more (counted as an evaluation),
+    # and the rounds need J~ at the start, which a start already at gtol does not: it costs
+    # one gradient, as in every solver of KEEPS_CONVERGED_START.
     value_evals = 1 if crawl else 0
-    f0 = pb.fun(x0) if crawl else jnp.zeros((), x0.dtype)
-    c = (x0, f0, jnp.array(0), jnp.array(1 + value_evals), inf_norm(pb.grad_fn(x0)))
+    gn0 = inf_norm(pb.grad_fn(x0))
+    zero = jnp.zeros((), x0.dtype)
+    if crawl:
+        descends = gn0 > opts.gtol
+        f0 = lax.cond(descends, pb.fun, lambda x: zero, x0)
+        nge0 = 1 + descends.astype(jnp.int64)
+    else:
+        f0, nge0 = zero, jnp.array(1)
+    c = (x0, f0, jnp.array(0), nge0, gn0)
     cur0 = (x0, f0) if patience > 1 else ()
     x, _, it, nge, gn, _, _, _ = lax.while_loop(cond, body, c + (jnp.array(0), state0, cur0))
     return x, relax_info(it, nge, gn, x, opts.gtol)
