@@ -48,7 +48,7 @@ RUN_KEYS = {
     "stop_dry_fraction": (float, None, "stop once the dry fraction reaches this, in (0, 1]"),
     "max_events": (int, None, "stop after this many flips (>= 1)"),
     "p_max": (float, None, "stop when p would exceed this; default p_onset + 20 dgamma"),
-    "solver": (str, _RUN.solver, "relaxation solver: auto, lbfgs, jaxopt-lbfgs, jaxopt-ncg, ..."),
+    "solver": (str, _RUN.solver, "relaxation solver: auto-current, auto, plbfgs, lbfgs, ..."),
     "gtol": (float, _RUN.gtol, "relaxation tolerance on max |dJ/du| (> 0)"),
     "maxiter": (int, None, "iteration cap per relaxation (>= 1); default: the solver's"),
     "snapshot_every": (int, None, "snapshot every this many events; default: ~4 along a crack"),
