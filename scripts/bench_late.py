@@ -53,6 +53,7 @@ import jaxcrack as jc  # noqa: E402
 from jaxcrack import blockchol, lbfgs, newton, precond, step  # noqa: E402
 from jaxcrack.mechanics import free_to_full, full_to_free, mechanical_energy  # noqa: E402
 from jaxcrack.solvers import hess_blocks, preconditioner_factor  # noqa: E402
+from jaxcrack.sweep_spec import SpecError, parse_seeds  # noqa: E402
 
 CASES = {
     "ip": dict(K=1e4, G=1e3, dgamma=1e-2),
@@ -379,13 +380,9 @@ def ensemble(rows_by_seed: dict, solvers: list) -> dict:
             ),
         }
         if s != ref:
+            base = [rows_by_seed[q][ref]["statistics"] for q in seeds]
             diffs = {
-                k: np.array(
-                    [
-                        st[k] - rows_by_seed[q][ref]["statistics"][k]
-                        for q, st in zip(seeds, stats, strict=True)
-                    ]
-                )
+                k: np.array([st[k] - b0[k] for st, b0 in zip(stats, base, strict=True)])
                 for k in keys
             }
             row["paired_diff_mean"] = {k: float(np.nanmean(d)) for k, d in diffs.items()}
@@ -404,8 +401,8 @@ def ensemble(rows_by_seed: dict, solvers: list) -> dict:
                 k
                 for k in seeds
                 if k not in same
-                and rows_by_seed[k][s].get("final_cells_differing") == 0
-                and rows_by_seed[k][s].get("final_p_index_diff") == 0
+                and rows_by_seed[k][s]["final_cells_differing"] == 0
+                and rows_by_seed[k][s]["final_p_index_diff"] == 0
             ]
             w = "wall_after_first_s"
             ratios = [rows_by_seed[k][ref][w] / rows_by_seed[k][s][w] for k in seeds]
@@ -472,17 +469,13 @@ def compare(runs: dict, solvers: list, fc: dict, prm: jc.Params) -> dict:
 
 
 def seed_list(text: str) -> list:
-    """``"0-7"`` or ``"0,3,5"`` (or a mix) -> sorted unique seeds; bad input exits naming it."""
-    seeds = set()
+    """``--seeds`` as the command line's ``jaxcrack run --seeds`` reads it (``START:STOP``, STOP
+    exclusive, or ``a,b,c``: :func:`jaxcrack.sweep_spec.parse_seeds`); bad input exits naming
+    the flag."""
     try:
-        for part in text.split(","):
-            lo, _, hi = part.partition("-")
-            seeds.update(range(int(lo), int(hi or lo) + 1))
-    except ValueError:
-        raise SystemExit(f"--seeds {text!r}: expected seeds like 0-7 or 0,3,5") from None
-    if not seeds or min(seeds) < 0:
-        raise SystemExit(f"--seeds {text!r}: expected non-negative seeds like 0-7 or 0,3,5")
-    return sorted(seeds)
+        return parse_seeds(text, "--seeds")
+    except SpecError as e:
+        raise SystemExit(str(e)) from None
 
 
 def factor_cost(n, case, rounds=20):
@@ -632,8 +625,9 @@ def main(argv=None):
     ap.add_argument(
         "--seeds",
         default=None,
-        help="a seed ensemble instead of --seed (0-7 or 0,3,5): every spec runs every seed, "
-        "and the JSON adds each seed's rows and the ensemble's statistics (paired differences)",
+        help="a seed ensemble instead of --seed (0:8, STOP exclusive, or 0,3,5): every spec "
+        "runs every seed, and the JSON adds each seed's rows and the ensemble's statistics "
+        "(paired differences)",
     )
     ap.add_argument("--cache", default="scripts/.cache/bench_late")
     ap.add_argument("--out", default="docs/benchmarks/late_stage.json")

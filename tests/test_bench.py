@@ -207,7 +207,7 @@ def test_bench_lanes_and_p_search_scripts(tmp_path):
     out = tmp_path / "late.json"
     late = ["--n", "6", "--dry", "0.2", "--cache", str(tmp_path / "late"), "--out", str(out)]
     specs = ["--solvers", "plbfgs", "plbfgs:descent_line_search=true", "--count-ops"]
-    load("bench_late").main(late + specs + ["--seeds", "0-1"])
+    load("bench_late").main(late + specs + ["--seeds", "0:2"])
     for case in json.loads(out.read_text())["cases"].values():
         assert sorted(case["seeds"]) == ["0", "1"]
         assert json.dumps(case["runs"]) == json.dumps(case["seeds"]["0"])

@@ -64,10 +64,11 @@ SOLVERS = (
     "optax-lbfgs",
 )
 # The solver of every relaxation unless one is named. "auto-current" since session 25: on
-# 8 seeds of each 32x32 case of issue 11, run to a dry fraction of 0.3, it was faster than
-# "auto" in every dry-fraction band and left fewer relaxations unconverged, and the runs'
-# statistics agreed (docs/benchmarks.md, "The default solver"). Runs and run directories
-# record their solver, so those made with "auto" keep it when resumed.
+# 8 seeds of each 32x32 case of issue 11, run to a dry fraction of 0.3, whole runs were 5-8x
+# faster than with "auto", with fewer evaluations per flip in every dry-fraction band and no
+# relaxation unconverged, and the runs' statistics agreed (docs/benchmarks.md, "The default
+# solver, and seed ensembles"). Runs and run directories record their solver, so those made
+# with "auto" keep it when resumed.
 DEFAULT_SOLVER = "auto-current"
 # max_n |dJ~/du_n| at which a relaxation has converged; docs/convergence.md justifies 1e-9.
 DEFAULT_GTOL = 1e-9
